@@ -102,3 +102,21 @@ def residuals(poses: np.ndarray, problem: Problem, angle_in_norm: bool = True) -
         backward=float(max(0.0, np.max(-terms.forward_progress(ops, x, y, th)))),
         min_dt=float(np.min(np.diff(t))),
     )
+
+
+def trajectory_cost(poses: np.ndarray, problem: Problem, weights: Weights = Weights()) -> float:
+    """The paper's loss at zero multipliers and without the collision term: one number to compare methods.
+
+    w_dist L_dist + w_time L_time + w_vel mean(delta_vel^2) + w_constr c sum(delta_nh^2). The collision
+    term is left out because each method's field differs; collisions are judged by the exact geometry.
+    """
+    x, y, th, t = (np.asarray(poses[:, i], dtype=float) for i in range(4))
+    ops = NUMPY
+    vel = terms.velocity_residual(ops, x, y, th, t, problem.desired_speed)
+    nh = terms.nonholonomic_residual(ops, x, y, th)
+    return float(
+        weights.dist * terms.smoothness(ops, x, y, th, weights.angle_weight)
+        + weights.time * terms.time_regularisation(ops, t)
+        + weights.vel * terms.velocity_loss(ops, vel)
+        + weights.constr * weights.constr_quadratic * np.sum(nh**2)
+    )
