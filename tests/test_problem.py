@@ -50,7 +50,8 @@ def test_trajectory_cost_is_smallest_for_the_uniform_straight_line():
     bent[8:12, 1] = 2.0
     assert trajectory_cost(bent, _problem()) > base
     # L_dist of a uniform straight line: 19 segments of (100/19)^2, weight 50.
-    assert base == pytest.approx(50 * 19 * (100 / 19) ** 2 + 100 * np.mean(np.diff(_straight()[:, 3]) ** 2), rel=1e-6)
+    expected = 50 * 19 * (100 / 19) ** 2 + 100 * np.mean(np.diff(_straight()[:, 3]) ** 2)
+    assert base == pytest.approx(expected, rel=1e-6)
 
 
 def test_problem_validation():
