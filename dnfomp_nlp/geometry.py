@@ -1,0 +1,402 @@
+"""Exact collision ground truth for the ego rectangle, vectorised over many poses.
+
+A pose is a row ``(x, y, theta, t)`` (m, m, rad, s) giving the centre and heading of the ego
+rectangle (length along the heading). It collides when its closed footprint
+
+- reaches outside the map bounds ("bounds"),
+- intersects a static restricted polygon ("static"),
+- leaves the union of the drivable polygons, when the scenario has them ("drivable"),
+- intersects moving obstacle i's rectangle at the same time t ("moving:i").
+
+Speed: the static part goes through a per-scenario signed-distance grid (exact distances from the
+grid nodes to the restricted set, computed once by shapely and cached on the scenario). The ego
+rectangle is covered by a few discs and contains a few smaller ones; since a distance function is
+1-Lipschitz, a node's distance minus half a cell diagonal bounds the distance at any pose near
+it, which decides most poses as certainly free or certainly colliding. Only the poses in the thin
+undecided band go to shapely's exact polygon intersection. Moving obstacles are rectangles: an
+exact separating-axis test in numpy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+_STATIC_CACHE_KEY = "geometry.static"
+#: a node grid is worth building from this many poses on; fewer go straight to shapely
+_GRID_MIN_POSES = 256
+#: at most this many nodes per grid axis (keeps the one-off build cost bounded on large maps)
+_GRID_MAX_NODES_PER_AXIS = 700
+_GRID_SPACING = 0.5  # m
+#: drivable polygons are grown by this much before the union, so that lanelets which share an
+#: edge up to rounding leave no sliver of "non-drivable" between them
+_DRIVABLE_WELD = 1e-3  # m
+
+
+# ----------------------------------------------------------------------------- footprints
+def _as_poses(poses) -> np.ndarray:
+    p = np.asarray(poses, dtype=float)
+    if p.ndim == 1 and p.size in (3, 4):
+        p = p[None, :]
+    if p.ndim != 2 or p.shape[1] not in (3, 4):
+        raise ValueError(f"poses must have shape (K, 4) with columns x, y, theta, t; got {p.shape}")
+    if p.shape[1] == 3:
+        p = np.concatenate([p, np.zeros((p.shape[0], 1))], axis=1)
+    if not np.all(np.isfinite(p)):
+        raise ValueError("poses contain non-finite values")
+    return p
+
+
+def rectangle_corners(x, y, theta, length: float, width: float) -> np.ndarray:
+    """Corners (K, 4, 2) of rectangles centred at (x, y) with heading theta, counter-clockwise."""
+    c, s = np.cos(theta), np.sin(theta)
+    hl, hw = 0.5 * length, 0.5 * width
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    cx = x[:, None] + c[:, None] * local[:, 0] - s[:, None] * local[:, 1]
+    cy = y[:, None] + s[:, None] * local[:, 0] + c[:, None] * local[:, 1]
+    return np.stack([cx, cy], axis=2)
+
+
+def _rect_polygons(corners: np.ndarray) -> np.ndarray:
+    return shapely.polygons(corners)
+
+
+def _rects_overlap(ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    """Separating-axis test for rectangle pairs (K, 4, 2) vs (K, 4, 2); touching counts as overlap."""
+    overlap = np.ones(ca.shape[0], dtype=bool)
+    for corners in (ca, cb):
+        for e in (1, 3):  # two edge directions give the two normals of a rectangle
+            axis = corners[:, e, :] - corners[:, 0, :]
+            pa = np.einsum("kij,kj->ki", ca, axis)
+            pb = np.einsum("kij,kj->ki", cb, axis)
+            overlap &= (pa.max(axis=1) >= pb.min(axis=1)) & (pb.max(axis=1) >= pa.min(axis=1))
+    return overlap
+
+
+# ----------------------------------------------------------------------------- static prepared data
+@dataclass
+class _Grid:
+    x0: float
+    y0: float
+    h: float
+    sd: np.ndarray  # (nx, ny) signed distance at nodes, m (negative inside the restricted set)
+
+
+class _Region:
+    """One restricted area ("static" or "drivable") with its exact geometry and a lazy SDF grid."""
+
+    def __init__(self, what: str, geom) -> None:
+        self.what = what
+        self.geom = geom
+        shapely.prepare(self.geom)
+        self.pieces = np.asarray(shapely.get_parts(geom))
+        self.tree = shapely.STRtree(self.pieces)
+        self.grid: _Grid | None = None
+
+    def distance(self, geoms: np.ndarray) -> np.ndarray:
+        """Distance (K,) from each geometry to this region (0 when they intersect)."""
+        idx, dist = self.tree.query_nearest(geoms, return_distance=True, all_matches=False)
+        out = np.full(len(geoms), np.inf)
+        np.minimum.at(out, idx[0], dist)
+        return out
+
+    def build_grid(self, bounds: tuple, pad: float, reach: float) -> _Grid:
+        """Signed distance at the nodes of a grid over bounds + pad, truncated beyond what a test
+        of radius ``reach`` (m) can use."""
+        if self.grid is None:
+            xmin, ymin, xmax, ymax = bounds
+            extent = max(xmax - xmin, ymax - ymin) + 2 * pad
+            h = max(_GRID_SPACING, extent / (_GRID_MAX_NODES_PER_AXIS - 1))
+            xs = np.arange(xmin - pad, xmax + pad + h, h)
+            ys = np.arange(ymin - pad, ymax + pad + h, h)
+            # a node's value matters only while |sd| < reach + slack (slack < h)
+            cutoff = reach + 2.0 * h + 1.0
+            self.grid = _Grid(float(xs[0]), float(ys[0]), h, _truncated_sdf(self.geom, xs, ys, cutoff))
+        return self.grid
+
+
+def _truncated_sdf(geom, xs: np.ndarray, ys: np.ndarray, cutoff: float) -> np.ndarray:
+    """Exact signed distance to ``geom`` at nodes (xs x ys), clipped to [-cutoff, cutoff].
+
+    Only nodes within ``cutoff`` of an edge need a distance, so each boundary edge updates the
+    window of nodes around its bounding box: the cost scales with the boundary length, not
+    with the number of nodes times the number of edges.
+    """
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    dist = np.full(gx.shape, cutoff)
+    h = xs[1] - xs[0]
+    rings = shapely.get_rings(shapely.get_parts(geom))
+    for ring in rings:
+        pts = shapely.get_coordinates(ring)
+        for (ax, ay), (bx, by) in zip(pts[:-1], pts[1:], strict=True):
+            i0 = max(0, int(np.floor((min(ax, bx) - cutoff - xs[0]) / h)))
+            i1 = min(xs.size, int(np.ceil((max(ax, bx) + cutoff - xs[0]) / h)) + 1)
+            j0 = max(0, int(np.floor((min(ay, by) - cutoff - ys[0]) / h)))
+            j1 = min(ys.size, int(np.ceil((max(ay, by) + cutoff - ys[0]) / h)) + 1)
+            if i0 >= i1 or j0 >= j1:
+                continue
+            px = gx[i0:i1, j0:j1] - ax
+            py = gy[i0:i1, j0:j1] - ay
+            ex, ey = bx - ax, by - ay
+            ee = ex * ex + ey * ey
+            u = np.clip((px * ex + py * ey) / ee, 0.0, 1.0) if ee > 0 else np.zeros_like(px)
+            d = np.hypot(px - u * ex, py - u * ey)
+            np.minimum(dist[i0:i1, j0:j1], d, out=dist[i0:i1, j0:j1])
+    inside = shapely.contains_xy(geom, gx.ravel(), gy.ravel()).reshape(gx.shape)
+    return np.where(inside, -dist, dist)
+
+
+class _StaticGeometry:
+    """Everything about a scenario's static map that collision tests need, built once."""
+
+    def __init__(self, scenario) -> None:
+        self.bounds = tuple(scenario.bounds)
+        self.length = float(scenario.ego.length)
+        self.width = float(scenario.ego.width)
+        self.regions: list[_Region] = []
+        if scenario.static_obstacles:
+            polys = shapely.make_valid(np.array([shapely.Polygon(q) for q in scenario.static_obstacles]))
+            self.regions.append(_Region("static", shapely.union_all(polys)))
+        if scenario.drivable is not None:
+            polys = shapely.make_valid(np.array([shapely.Polygon(q) for q in scenario.drivable]))
+            driv = shapely.union_all(shapely.buffer(polys, _DRIVABLE_WELD))
+            outside = shapely.difference(shapely.box(*self.bounds), driv)
+            if not outside.is_empty:
+                self.regions.append(_Region("drivable", outside))
+        # discs along the long axis: covering discs (free test) and inscribed discs (hit test)
+        n = max(1, math.ceil(self.length / self.width))
+        offsets = (np.arange(n) + 0.5) * self.length / n - 0.5 * self.length
+        self.cover_offsets = offsets
+        self.cover_radius = math.hypot(0.5 * self.length / n, 0.5 * self.width)
+        reach = 0.5 * (self.length - self.width)
+        self.inner_offsets = np.clip(offsets, -reach, reach)
+        self.inner_radius = 0.5 * self.width
+
+    def grid_for(self, region: _Region) -> _Grid:
+        return region.build_grid(self.bounds, pad=self.length, reach=self.cover_radius)
+
+    def region_masks(self, poses: np.ndarray, use_grid: bool) -> dict[str, np.ndarray]:
+        """Exact mask (K,) per region for poses (K, 4)."""
+        out = {}
+        for region in self.regions:
+            out[region.what] = self._region_mask(region, poses, use_grid)
+        return out
+
+    def _region_mask(self, region: _Region, poses: np.ndarray, use_grid: bool) -> np.ndarray:
+        k = poses.shape[0]
+        hit = np.zeros(k, dtype=bool)
+        undecided = np.ones(k, dtype=bool)
+        if use_grid and k:
+            grid = self.grid_for(region)
+            x, y, th = poses[:, 0], poses[:, 1], poses[:, 2]
+            c, s = np.cos(th), np.sin(th)
+            slack = grid.h * math.sqrt(0.5)
+            nx, ny = grid.sd.shape
+            free_all = np.ones(k, dtype=bool)
+            on_grid = np.ones(k, dtype=bool)
+            for off_c, off_i in zip(self.cover_offsets, self.inner_offsets, strict=True):
+                sd_c, ok_c = _lookup(grid, x + c * off_c, y + s * off_c, nx, ny)
+                free_all &= sd_c - slack > self.cover_radius
+                on_grid &= ok_c
+                sd_i, ok_i = _lookup(grid, x + c * off_i, y + s * off_i, nx, ny)
+                hit |= ok_i & (sd_i + slack < self.inner_radius)
+                on_grid &= ok_i
+            free_all &= on_grid
+            undecided = ~(free_all | hit)
+        if np.any(undecided):
+            p = poses[undecided]
+            rects = _rect_polygons(rectangle_corners(p[:, 0], p[:, 1], p[:, 2], self.length, self.width))
+            hit[undecided] = shapely.intersects(region.geom, rects)
+        return hit
+
+    def region_distances(self, rects: np.ndarray) -> np.ndarray:
+        d = np.full(len(rects), np.inf)
+        for region in self.regions:
+            d = np.minimum(d, region.distance(rects))
+        return d
+
+
+def _lookup(grid: _Grid, x: np.ndarray, y: np.ndarray, nx: int, ny: int):
+    i = np.rint((x - grid.x0) / grid.h).astype(np.int64)
+    j = np.rint((y - grid.y0) / grid.h).astype(np.int64)
+    ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+    sd = grid.sd[np.clip(i, 0, nx - 1), np.clip(j, 0, ny - 1)]
+    return sd, ok
+
+
+def _static(scenario) -> _StaticGeometry:
+    cache = scenario._cache
+    geo = cache.get(_STATIC_CACHE_KEY)
+    if geo is None:
+        geo = _StaticGeometry(scenario)
+        cache[_STATIC_CACHE_KEY] = geo
+    return geo
+
+
+def share_static_cache(source, target) -> None:
+    """Let ``target`` reuse ``source``'s prepared static map (same bounds, polygons and ego size).
+
+    Used by ``Scenario.with_moving_obstacles`` so that replanning loops do not rebuild grids.
+    """
+    geo = source._cache.get(_STATIC_CACHE_KEY)
+    if geo is not None:
+        target._cache[_STATIC_CACHE_KEY] = geo
+
+
+# ----------------------------------------------------------------------------- masks
+def _bounds_mask(bounds: tuple, corners: np.ndarray) -> np.ndarray:
+    xmin, ymin, xmax, ymax = bounds
+    cx, cy = corners[..., 0], corners[..., 1]
+    return ((cx < xmin) | (cx > xmax) | (cy < ymin) | (cy > ymax)).any(axis=1)
+
+
+def _moving_mask(scenario, poses: np.ndarray, index: int) -> np.ndarray:
+    obs = scenario.moving_obstacles[index]
+    ego = scenario.ego
+    op = obs.pose_at(poses[:, 3])
+    reach = math.hypot(ego.length, ego.width) / 2 + math.hypot(obs.length, obs.width) / 2
+    near = np.hypot(op[:, 0] - poses[:, 0], op[:, 1] - poses[:, 1]) <= reach
+    hit = np.zeros(poses.shape[0], dtype=bool)
+    if np.any(near):
+        p, q = poses[near], op[near]
+        ca = rectangle_corners(p[:, 0], p[:, 1], p[:, 2], ego.length, ego.width)
+        cb = rectangle_corners(q[:, 0], q[:, 1], q[:, 2], obs.length, obs.width)
+        hit[near] = _rects_overlap(ca, cb)
+    return hit
+
+
+def component_masks(scenario, poses, include_moving: bool = True) -> dict[str, np.ndarray]:
+    """Collision mask (K,) per cause: "bounds", "static", "drivable" (when present), "moving:i"."""
+    p = _as_poses(poses)
+    geo = _static(scenario)
+    corners = rectangle_corners(p[:, 0], p[:, 1], p[:, 2], geo.length, geo.width)
+    out = {"bounds": _bounds_mask(geo.bounds, corners)}
+    out.update(geo.region_masks(p, use_grid=p.shape[0] >= _GRID_MIN_POSES))
+    if include_moving:
+        for i in range(len(scenario.moving_obstacles)):
+            out[f"moving:{i}"] = _moving_mask(scenario, p, i)
+    return out
+
+
+def collision_reasons(scenario, poses, include_moving: bool = True) -> list[str]:
+    """Names of the causes for which any of ``poses`` collides (empty when all are free)."""
+    return [k for k, m in component_masks(scenario, poses, include_moving).items() if np.any(m)]
+
+
+def collision_mask(scenario, poses, include_moving: bool = True) -> np.ndarray:
+    """(K,) bool: does the ego footprint at each pose (K, 4) collide? Exact.
+
+    With ``include_moving=False`` the t column is ignored. Poses already out of bounds skip the
+    other tests (the answer is known).
+    """
+    p = _as_poses(poses)
+    geo = _static(scenario)
+    corners = rectangle_corners(p[:, 0], p[:, 1], p[:, 2], geo.length, geo.width)
+    hit = _bounds_mask(geo.bounds, corners)
+    use_grid = p.shape[0] >= _GRID_MIN_POSES
+    for region in geo.regions:
+        rest = np.flatnonzero(~hit)
+        if rest.size == 0:
+            break
+        hit[rest] = geo._region_mask(region, p[rest], use_grid)
+    if include_moving:
+        for i in range(len(scenario.moving_obstacles)):
+            rest = np.flatnonzero(~hit)
+            if rest.size == 0:
+                break
+            hit[rest] = _moving_mask(scenario, p[rest], i)
+    return hit
+
+
+def label_function(scenario, include_moving: bool = True):
+    """A labelling callable ``f(poses (K, 4) ndarray) -> (K,) bool`` for the field trainer.
+
+    Builds the scenario's distance grids up front so the first training step is not slow.
+    """
+    geo = _static(scenario)
+    for region in geo.regions:
+        geo.grid_for(region)
+
+    def labels(poses: np.ndarray) -> np.ndarray:
+        return collision_mask(scenario, poses, include_moving=include_moving)
+
+    return labels
+
+
+# ----------------------------------------------------------------------------- clearances
+def clearances(scenario, poses) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (m) from the ego footprint at each pose (K, 4) to the static map and to moving obstacles.
+
+    Returns ``(static (K,), moving (K,))``; 0 when touching or colliding. The static clearance
+    includes the map edge (and the edge of the drivable area), so it is always finite; the moving
+    one is ``inf`` when the scenario has no moving obstacles.
+    """
+    return _clearances(scenario, _as_poses(poses), include_moving=True)
+
+
+def _clearances(scenario, p: np.ndarray, include_moving: bool) -> tuple[np.ndarray, np.ndarray]:
+    geo = _static(scenario)
+    corners = rectangle_corners(p[:, 0], p[:, 1], p[:, 2], geo.length, geo.width)
+    xmin, ymin, xmax, ymax = geo.bounds
+    cx, cy = corners[..., 0], corners[..., 1]
+    to_edge = np.minimum.reduce([cx - xmin, xmax - cx, cy - ymin, ymax - cy]).min(axis=1)
+    rects = _rect_polygons(corners)
+    static = np.minimum(np.maximum(to_edge, 0.0), geo.region_distances(rects))
+    moving = np.full(p.shape[0], np.inf)
+    for obs in scenario.moving_obstacles if include_moving else ():
+        q = obs.pose_at(p[:, 3])
+        orects = _rect_polygons(rectangle_corners(q[:, 0], q[:, 1], q[:, 2], obs.length, obs.width))
+        moving = np.minimum(moving, shapely.distance(rects, orects))
+    return static, moving
+
+
+# ----------------------------------------------------------------------------- trajectories
+@dataclass(frozen=True)
+class CollisionReport:
+    """Result of :func:`check_trajectory`.
+
+    first_collision: None, or a dict with ``index`` (of the dense sample), ``segment`` (index i of
+    the trajectory segment [i, i+1] it lies on), ``t``, ``x``, ``y``, ``theta`` and ``what``
+    ("bounds", "static", "drivable" or "moving:<i>"). Clearances in m over all dense samples.
+    """
+
+    collision_free: bool
+    first_collision: dict | None
+    min_clearance_static: float
+    min_clearance_moving: float
+    n_checked: int
+
+
+def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float = 0.25,
+                     max_dt: float = 0.05) -> CollisionReport:
+    """Check a trajectory's poses and sub-steps at most ``max_ds`` m and ``max_dt`` s apart.
+
+    ``traj`` is a Trajectory or a (N, 4) pose array.
+    """
+    from dnfomp_nlp.trajectory import Trajectory
+
+    tr = traj if isinstance(traj, Trajectory) else Trajectory.from_poses(traj)
+    dense = tr.densified(max_ds=max_ds, max_dt=max_dt)
+    p = dense.poses
+    masks = component_masks(scenario, p, include_moving=include_moving)
+    any_hit = np.zeros(p.shape[0], dtype=bool)
+    for m in masks.values():
+        any_hit |= m
+    first = None
+    if np.any(any_hit):
+        i = int(np.argmax(any_hit))
+        what = next(k for k, m in masks.items() if m[i])
+        seg = int(np.clip(np.searchsorted(tr.t, p[i, 3], side="right") - 1, 0, tr.n - 2))
+        first = {"index": i, "segment": seg, "t": float(p[i, 3]), "x": float(p[i, 0]), "y": float(p[i, 1]),
+                 "theta": float(p[i, 2]), "what": what}
+    static, moving = _clearances(scenario, p, include_moving)
+    return CollisionReport(
+        collision_free=first is None,
+        first_collision=first,
+        min_clearance_static=float(static.min()),
+        min_clearance_moving=float(moving.min()),
+        n_checked=int(p.shape[0]),
+    )
