@@ -1,0 +1,206 @@
+"""IPOPT (through CasADi ``nlpsol``) on a :class:`formulations.nlp.Nlp`.
+
+``solve(nlp, z0, config, warm=None) -> SolveResult``. The solver instance is built once per NLP and
+option set and kept in ``nlp.cache`` (building it derives the Lagrangian Hessian, which costs more
+than a warm solve). A warm start passes the previous primal point and multipliers and switches on
+IPOPT's warm-start options (a separate solver instance, because IPOPT reads options at creation).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from formulations.nlp import Nlp
+from formulations.result import SolveResult
+from formulations.status import Status, from_ipopt
+
+HESSIANS = ("exact", "limited-memory")
+
+
+@dataclass(frozen=True)
+class IpoptConfig:
+    """IPOPT options (the subset this project varies); units: tolerances in the NLP's units, time in s.
+
+    warm_*: the options used when ``solve`` gets warm data (the previous solution and multipliers):
+    start near the solution with a small barrier parameter and small bound pushes, so IPOPT does
+    not first move the iterate away from the bounds it sits on.
+    record_iterates: keep every iterate (for the per-iteration wall time and the best iterate of a
+    failed solve); costs one copy of z per iteration.
+    """
+
+    max_iter: int = 500
+    tol: float = 1e-8
+    constr_viol_tol: float = 1e-8
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = 15
+    linear_solver: str = "mumps"
+    hessian: str = "exact"
+    print_level: int = 0
+    max_wall_time: float = 60.0
+    warm_mu_init: float = 1e-4
+    warm_bound_push: float = 1e-6
+    record_iterates: bool = True
+
+    def __post_init__(self) -> None:
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+        if self.max_iter < 0 or self.tol <= 0 or self.max_wall_time <= 0:
+            raise ValueError("max_iter must be >= 0, tol and max_wall_time positive")
+
+
+def ipopt_options(config: IpoptConfig, warm: bool) -> dict[str, Any]:
+    """The ``ipopt.*`` option dict for nlpsol."""
+    opts = {
+        "max_iter": config.max_iter,
+        "tol": config.tol,
+        "constr_viol_tol": config.constr_viol_tol,
+        "acceptable_tol": config.acceptable_tol,
+        "acceptable_iter": config.acceptable_iter,
+        "linear_solver": config.linear_solver,
+        "hessian_approximation": config.hessian,
+        "print_level": config.print_level,
+        "max_wall_time": config.max_wall_time,
+        "sb": "yes",
+    }
+    if warm:
+        push = config.warm_bound_push
+        opts.update({
+            "warm_start_init_point": "yes",
+            "mu_init": config.warm_mu_init,
+            "warm_start_bound_push": push,
+            "warm_start_bound_frac": push,
+            "warm_start_slack_bound_push": push,
+            "warm_start_slack_bound_frac": push,
+            "warm_start_mult_bound_push": push,
+        })
+    return opts
+
+
+class _Recorder(ca.Callback):
+    """IPOPT intermediate callback: wall time and primal point of every iterate."""
+
+    def __init__(self, nz: int, ng: int):
+        ca.Callback.__init__(self)
+        self.nz, self.ng = nz, ng
+        self.times: list[float] = []
+        self.points: list[np.ndarray] = []
+        self.t0 = 0.0
+        self.construct("ipopt_recorder", {})
+
+    def reset(self) -> None:
+        self.times, self.points, self.t0 = [], [], time.perf_counter()
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        n = ca.nlpsol_out(i)
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nz)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        if n == "f":
+            return ca.Sparsity.dense(1)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        self.times.append(time.perf_counter() - self.t0)
+        self.points.append(np.asarray(arg[0].full()).reshape(-1))
+        return [0]
+
+
+def _solver(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[ca.Function, _Recorder | None]:
+    key = ("ipopt", config, warm)
+    if key not in nlp.cache:
+        opts: dict[str, Any] = {"ipopt": ipopt_options(config, warm), "print_time": False}
+        rec = None
+        if config.record_iterates:
+            rec = _Recorder(nlp.nz, nlp.ng)
+            opts["iteration_callback"] = rec
+        solver = ca.nlpsol("ipopt", "ipopt", {"x": nlp.z, "f": nlp.f_expr, "g": nlp.g_expr}, opts)
+        nlp.cache[key] = (solver, rec)  # the recorder must live as long as the solver
+    return nlp.cache[key]
+
+
+def prepare(nlp: Nlp, config: IpoptConfig, warm: bool = False) -> None:
+    """Build the solver instance ahead of time (so that a timed solve measures only the solve)."""
+    _solver(nlp, config, warm)
+
+
+def _trace(stats: dict, rec: _Recorder | None) -> list[dict[str, float]]:
+    it = stats.get("iterations") or {}
+    objs, inf_pr, inf_du = it.get("obj", []), it.get("inf_pr", []), it.get("inf_du", [])
+    times = rec.times if rec is not None else []
+    trace = []
+    for i in range(len(objs)):
+        row = {"iter": float(i), "objective": float(objs[i]), "violation": float(inf_pr[i]),
+               "inf_du": float(inf_du[i]) if i < len(inf_du) else float("nan")}
+        row["wall_s"] = float(times[i]) if i < len(times) else float("nan")
+        trace.append(row)
+    return trace
+
+
+def _best_iterate(nlp: Nlp, final: np.ndarray, rec: _Recorder | None) -> np.ndarray:
+    """For a failed solve: the recorded iterate with the smallest constraint violation."""
+    candidates = [final] + (rec.points if rec is not None else [])
+    return min(candidates, key=nlp.violation)
+
+
+def solve(
+    nlp: Nlp, z0: np.ndarray | None, config: IpoptConfig = IpoptConfig(), warm: dict | None = None
+) -> SolveResult:
+    """Solve ``nlp`` from ``z0`` (nz,), or warm from ``warm`` = {"x", "lam_x", "lam_g"} of a previous solve.
+
+    A warm start uses ``warm["x"]`` as the primal start point when ``z0`` is None. Returns the
+    solution (or, when IPOPT fails, its least-violating iterate with the failing status).
+    """
+    use_warm = warm is not None and "lam_g" in warm and np.size(warm["lam_g"]) == nlp.ng
+    solver, rec = _solver(nlp, config, use_warm)
+    x0 = np.asarray(warm["x"] if z0 is None and warm is not None else z0, dtype=float).reshape(-1)
+    if x0.size != nlp.nz:
+        raise ValueError(f"start point must have {nlp.nz} entries, got {x0.size}")
+    args = {"x0": np.clip(x0, nlp.lbz, nlp.ubz), "lbx": nlp.lbz, "ubx": nlp.ubz,
+            "lbg": nlp.lbg, "ubg": nlp.ubg}
+    if use_warm:
+        args["lam_x0"] = np.asarray(warm["lam_x"], dtype=float)
+        args["lam_g0"] = np.asarray(warm["lam_g"], dtype=float)
+    if rec is not None:
+        rec.reset()
+    t0 = time.perf_counter()
+    sol = solver(**args)
+    seconds = time.perf_counter() - t0
+    stats = solver.stats()
+    status = from_ipopt(str(stats.get("return_status", "")))
+    z = np.asarray(sol["x"].full()).reshape(-1)
+    if not status.converged:
+        z = _best_iterate(nlp, z, rec)
+    lam_x, lam_g = (np.asarray(sol[k].full()).reshape(-1) for k in ("lam_x", "lam_g"))
+    return SolveResult(
+        poses=nlp.unpack(z),
+        status=status,
+        iterations=int(stats.get("iter_count", 0)),
+        objective=float(nlp.f(z)),
+        seconds=seconds,
+        trace=_trace(stats, rec),
+        warm={"x": z, "lam_x": lam_x, "lam_g": lam_g},
+        message=str(stats.get("return_status", "")),
+        extra={"violation": nlp.violation(z), "warm_started": use_warm,
+               "t_wall_total": float(stats.get("t_wall_total", seconds))},
+    )
+
+
+__all__ = ["IpoptConfig", "Status", "ipopt_options", "prepare", "solve"]

@@ -1,0 +1,292 @@
+"""The DNFOMP trajectory problem as a nonlinear program (CasADi), shared by IPOPT and SQP.
+
+Contract (stable; ``formulations.ipopt`` and ``formulations.sqp_osqp`` code against it)::
+
+    nlp = build_nlp(problem, weights, field_fn, config)   # -> Nlp
+    z = nlp.pack(poses)            # poses (N, 4) -> z (nz,); start/goal pose taken from the problem
+    poses = nlp.unpack(z)          # z (nz,) -> (N, 4) with the fixed start (t = 0) and goal pose
+    nlp.f(z) -> 1 x 1              # objective
+    nlp.g(z) -> ng x 1             # constraints, lbg <= g <= ubg
+    nlp.grad_f(z) -> nz x 1
+    nlp.jac_g(z) -> ng x nz        # sparse
+    nlp.hess_gn(z) -> nz x nz      # sparse, PSD Gauss-Newton Hessian of f (lower+upper stored)
+    nlp.lbz, nlp.ubz (nz,), nlp.lbg, nlp.ubg (ng,)   # numpy float64, +-inf where unbounded
+    nlp.g_slices: {"nonholonomic", "velocity", "curvature", "forward", "dt", ["collision"]} -> slice
+
+Variables ``z``: the interior poses, pose-major ``[x_1, y_1, theta_1, t_1, ..., x_{N-2}, ..., t_{N-2}]``,
+then the free goal time ``T`` (so ``nz = 4 (N - 2) + 1``). The start pose, ``t_0 = 0`` and the goal pose
+are constants. ``x, y`` are bounded by the map, times by ``[dt_min, inf)``.
+
+Objective, written as ``f = 0.5 ||r(z)||^2 + sum_j c_j softplus_beta(F_j(z))`` (that split is what the
+Gauss-Newton Hessian ``J_r^T J_r + sum_j c_j softplus_beta''(F_j) grad F_j grad F_j^T`` uses)::
+
+    w_dist L_dist + w_time L_time  [+ w_vel mean(delta_vel^2) in max_speed mode]
+                                   [+ w_col mean(softplus_beta(F)) in penalty mode]
+
+with the terms of :mod:`formulations.terms` (the same the Adam baseline uses), so at a feasible point
+``f`` equals ``formulations.problem.trajectory_cost`` (plus the collision term in penalty mode).
+
+Constraints (blocks of ``g`` in this order, each one entry per segment unless said otherwise):
+
+- ``nonholonomic``: the sideways slip ``delta_nh = 0``.
+- ``velocity``: ``equality``: the paper's ``delta_vel = v_e dt - |(dx, dy, dtheta)| = 0`` (pins the speed);
+  ``max_speed``: ``speed_margin = v_e dt - |(dx, dy)| >= 0`` (the car may brake; the desired speed is
+  tracked in the objective).
+- ``curvature``: the chord condition ``curvature_margin >= 0`` (turning radius at least 1/kappa_max).
+- ``forward``: forward progress along the mean heading ``>= 0`` (no reversing, no cusps).
+- ``dt``: ``t_{i+1} - t_i >= dt_min``.
+- ``collision`` (constraint mode only): the field's logit ``F <= -collision_margin`` at every interior
+  pose and at the points at fractions ``segment_u`` along every segment (``n_field_points`` of them,
+  the ``k`` to pass to ``field.to_casadi``).
+
+The analytic part is an SX function (fast derivatives); the field is called on MX, because the fast
+field export is a ``casadi.Callback`` and only MX graphs can call one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from formulations import terms
+from formulations.ops import CASADI
+from formulations.problem import Problem, Weights
+
+VELOCITY_MODES = ("equality", "max_speed")
+COLLISION_MODES = ("constraint", "penalty", "none")
+
+
+@dataclass(frozen=True)
+class NlpConfig:
+    """How the problem is posed.
+
+    velocity: "max_speed" (default: v_e is a speed limit, tracked in the objective, so the car can
+    brake for an obstacle) or "equality" (the paper's delta_vel = 0, the speed pinned to v_e).
+    collision: "constraint" (F <= -collision_margin), "penalty" (softplus in the objective) or "none".
+    collision_margin: logit units below the decision boundary (1.0 is a collision probability of 0.27).
+    segment_u: fractions along each segment where the field is also evaluated (0 < u < 1).
+    dt_min: smallest time step, s. angle_in_norm: dtheta inside the paper's velocity residual.
+    """
+
+    velocity: str = "max_speed"
+    collision: str = "constraint"
+    collision_margin: float = 1.0
+    segment_u: tuple[float, ...] = (0.5,)
+    dt_min: float = 1e-2
+    angle_in_norm: bool = True
+
+    def __post_init__(self) -> None:
+        if self.velocity not in VELOCITY_MODES:
+            raise ValueError(f"velocity must be one of {VELOCITY_MODES}, got {self.velocity!r}")
+        if self.collision not in COLLISION_MODES:
+            raise ValueError(f"collision must be one of {COLLISION_MODES}, got {self.collision!r}")
+        if not all(0.0 < float(u) < 1.0 for u in self.segment_u):
+            raise ValueError(f"segment_u must be fractions strictly between 0 and 1, got {self.segment_u}")
+        if not self.dt_min > 0:
+            raise ValueError(f"dt_min must be a positive number of seconds, got {self.dt_min}")
+
+
+@dataclass
+class Nlp:
+    """A built NLP; see the module docstring for the meaning of every field."""
+
+    problem: Problem
+    weights: Weights
+    config: NlpConfig
+    nz: int
+    ng: int
+    z: ca.MX
+    f_expr: ca.MX
+    g_expr: ca.MX
+    f: ca.Function
+    g: ca.Function
+    grad_f: ca.Function
+    jac_g: ca.Function
+    hess_gn: ca.Function
+    residual: ca.Function  # z -> r, the least-squares residual of the objective
+    lbz: np.ndarray
+    ubz: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    g_slices: dict[str, slice]
+    n_field_points: int
+    field_fn: Any = None
+    cache: dict[str, Any] = field(default_factory=dict)  # per-NLP solver instances (formulations.ipopt)
+
+    @property
+    def n_poses(self) -> int:
+        return self.problem.n_poses
+
+    def pack(self, poses: np.ndarray) -> np.ndarray:
+        """(N, 4) poses -> z (nz,). The end poses of ``poses`` are ignored, except the goal time."""
+        p = np.asarray(poses, dtype=float)
+        if p.shape != (self.n_poses, 4):
+            raise ValueError(f"poses must have shape ({self.n_poses}, 4), got {p.shape}")
+        return np.concatenate([p[1:-1].reshape(-1), p[-1:, 3]])
+
+    def unpack(self, z: Any) -> np.ndarray:
+        """z (nz,) -> (N, 4) poses with the fixed start (t = 0) and the fixed goal pose."""
+        v = np.asarray(z, dtype=float).reshape(-1)
+        if v.size != self.nz:
+            raise ValueError(f"z must have {self.nz} entries, got {v.size}")
+        s, gl = self.problem.start, self.problem.goal
+        first = np.array([[s[0], s[1], s[2], 0.0]])
+        last = np.array([[gl[0], gl[1], gl[2], v[-1]]])
+        return np.vstack([first, v[:-1].reshape(-1, 4), last])
+
+    def violation(self, z: np.ndarray) -> float:
+        """Largest violation of any constraint or variable bound at z (units of each block)."""
+        gv = np.asarray(self.g(z)).reshape(-1)
+        zv = np.asarray(z, dtype=float).reshape(-1)
+        parts = [self.lbg - gv, gv - self.ubg, self.lbz - zv, zv - self.ubz, [0.0]]
+        return float(max(np.max(p) for p in parts))
+
+
+def n_field_points(problem: Problem, config: NlpConfig) -> int:
+    """k of the field function: interior poses plus ``len(segment_u)`` points on each segment."""
+    if config.collision == "none":
+        return 0
+    n = problem.n_poses
+    return (n - 2) + len(config.segment_u) * (n - 1)
+
+
+def _trajectory_vectors(problem: Problem, z: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Full x, y, theta, t column vectors (length N) from z, with the fixed end poses."""
+    interior = ca.reshape(z[:-1], 4, problem.n_poses - 2)  # column j is pose j + 1
+    s, g = problem.start, problem.goal
+    rows = []
+    for k, (a, b) in enumerate(zip((s[0], s[1], s[2], 0.0), (g[0], g[1], g[2], None), strict=True)):
+        end = z[-1] if b is None else ca.SX(b)
+        rows.append(ca.vertcat(ca.SX(a), interior[k, :].T, end))
+    return tuple(rows)
+
+
+def _field_points(x, y, th, t, config: NlpConfig) -> ca.SX:
+    """4 x k pose matrix where the field is evaluated: interior poses, then each u's segment points."""
+    cols = [ca.horzcat(x[1:-1], y[1:-1], th[1:-1], t[1:-1])]
+    for u in config.segment_u:
+        cols.append(ca.horzcat(*terms.segment_points(CASADI, x, y, th, t, float(u))))
+    return ca.vertcat(*cols).T
+
+
+def _least_squares(problem: Problem, weights: Weights, config: NlpConfig, x, y, th, t) -> ca.SX:
+    """r with 0.5 ||r||^2 = the smooth part of the objective (checked against the terms in tests)."""
+    m = problem.n_poses - 1
+    dth = weights.angle_weight * terms.heading_steps(CASADI, th)
+    r = [np.sqrt(2 * weights.dist) * v for v in (terms.diff(x), terms.diff(y), dth)]
+    r.append(np.sqrt(2 * weights.time / m) * terms.diff(t))
+    if config.velocity == "max_speed":
+        vel = terms.velocity_residual(CASADI, x, y, th, t, problem.desired_speed, config.angle_in_norm)
+        r.append(np.sqrt(2 * weights.vel / m) * vel)
+    return ca.vertcat(*r)
+
+
+def _objective_terms(problem: Problem, weights: Weights, config: NlpConfig, x, y, th, t) -> ca.SX:
+    """The smooth objective written with the shared terms (what the baseline minimises, at lambda = 0)."""
+    f = weights.dist * terms.smoothness(CASADI, x, y, th, weights.angle_weight)
+    f = f + weights.time * terms.time_regularisation(CASADI, t)
+    if config.velocity == "max_speed":
+        vel = terms.velocity_residual(CASADI, x, y, th, t, problem.desired_speed, config.angle_in_norm)
+        f = f + weights.vel * terms.velocity_loss(CASADI, vel)
+    return f
+
+
+def _constraint_blocks(
+    problem: Problem, config: NlpConfig, x, y, th, t
+) -> list[tuple[str, ca.SX, float, float]]:
+    """(name, expression, lower, upper) of every analytic constraint block."""
+    if config.velocity == "equality":
+        delta = terms.velocity_residual(CASADI, x, y, th, t, problem.desired_speed, config.angle_in_norm)
+        vel = (delta, 0.0, 0.0)
+    else:
+        vel = (terms.speed_margin(CASADI, x, y, t, problem.desired_speed), 0.0, np.inf)
+    return [
+        ("nonholonomic", terms.nonholonomic_residual(CASADI, x, y, th), 0.0, 0.0),
+        ("velocity", *vel),
+        ("curvature", terms.curvature_margin(CASADI, x, y, th, problem.max_curvature), 0.0, np.inf),
+        ("forward", terms.forward_progress(CASADI, x, y, th), 0.0, np.inf),
+        ("dt", terms.diff(t), config.dt_min, np.inf),
+    ]
+
+
+def _variable_bounds(problem: Problem, config: NlpConfig) -> tuple[np.ndarray, np.ndarray]:
+    xmin, ymin, xmax, ymax = problem.bounds
+    n_int = problem.n_poses - 2
+    lo = np.tile([xmin, ymin, -np.inf, config.dt_min], n_int)
+    hi = np.tile([xmax, ymax, np.inf, np.inf], n_int)
+    return np.append(lo, config.dt_min * (problem.n_poses - 1)), np.append(hi, np.inf)
+
+
+def _check_field(field_fn: Any, k: int, config: NlpConfig) -> None:
+    if config.collision == "none":
+        return
+    if field_fn is None:
+        raise ValueError(
+            f"collision={config.collision!r} needs a field function; pass one or use collision='none'"
+        )
+    if field_fn.n_in() != 1 or field_fn.size_in(0) != (4, k) or field_fn.size_out(0) != (1, k):
+        raise ValueError(
+            f"field_fn must map 4 x {k} poses to 1 x {k} logits (field.to_casadi(model, k={k})), "
+            f"got {field_fn.size_in(0)} -> {field_fn.size_out(0)}"
+        )
+
+
+def build_nlp(problem: Problem, weights: Weights, field_fn: ca.Function | None, config: NlpConfig) -> Nlp:
+    """Build the NLP of ``problem``; ``field_fn`` maps 4 x k poses to 1 x k logits, k = n_field_points."""
+    k = n_field_points(problem, config)
+    _check_field(field_fn, k, config)
+    nz = 4 * (problem.n_poses - 2) + 1
+    zs = ca.SX.sym("z", nz)
+    x, y, th, t = _trajectory_vectors(problem, zs)
+    blocks = _constraint_blocks(problem, config, x, y, th, t)
+    r_sx = _least_squares(problem, weights, config, x, y, th, t)
+    pts = _field_points(x, y, th, t, config) if k else ca.SX(4, 0)
+    f_sx = _objective_terms(problem, weights, config, x, y, th, t)
+    g_sx = ca.vertcat(*(b[1] for b in blocks))
+    analytic = ca.Function("analytic", [zs], [f_sx, g_sx, r_sx, pts], ["z"], ["f", "g", "r", "P"])
+    jr = ca.Function("jac_r", [zs], [ca.jacobian(r_sx, zs)])
+
+    z = ca.MX.sym("z", nz)
+    f_ls, g_an, _, p_mx = analytic(z)
+    f_expr, g_parts = f_ls, [g_an]
+    h_gn = ca.mtimes(jr(z).T, jr(z))
+    if k:
+        logits = field_fn(p_mx).T
+        if config.collision == "penalty":
+            c = weights.col / k
+            beta = weights.softplus_beta
+            f_expr = f_expr + c * CASADI.sum(CASADI.softplus(logits, beta))
+            sig = 1.0 / (1.0 + ca.exp(-beta * logits))
+            jf = ca.jacobian(logits, z)
+            h_gn = h_gn + ca.mtimes(jf.T, ca.mtimes(ca.diag(c * beta * sig * (1 - sig)), jf))
+        else:
+            g_parts.append(logits)
+    g_expr = ca.vertcat(*g_parts)
+
+    slices, lbg, ubg, start = {}, [], [], 0
+    m = problem.n_poses - 1
+    for name, _, lo, hi in blocks:
+        slices[name] = slice(start, start + m)
+        lbg.append(np.full(m, lo))
+        ubg.append(np.full(m, hi))
+        start += m
+    if k and config.collision == "constraint":
+        slices["collision"] = slice(start, start + k)
+        lbg.append(np.full(k, -np.inf))
+        ubg.append(np.full(k, -float(config.collision_margin)))
+    lbz, ubz = _variable_bounds(problem, config)
+    return Nlp(
+        problem=problem, weights=weights, config=config, nz=nz, ng=int(g_expr.numel()), z=z,
+        f_expr=f_expr, g_expr=g_expr,
+        f=ca.Function("f", [z], [f_expr]),
+        g=ca.Function("g", [z], [g_expr]),
+        grad_f=ca.Function("grad_f", [z], [ca.gradient(f_expr, z)]),
+        jac_g=ca.Function("jac_g", [z], [ca.jacobian(g_expr, z)]),
+        hess_gn=ca.Function("hess_gn", [z], [h_gn]),
+        residual=ca.Function("residual", [zs], [r_sx]),
+        lbz=lbz, ubz=ubz, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg),
+        g_slices=slices, n_field_points=k, field_fn=field_fn,
+    )
