@@ -24,13 +24,14 @@ from commonroad.scenario.trajectory import Trajectory as CrTrajectory  # noqa: E
 from shapely.geometry import Point, Polygon, box  # noqa: E402
 from shapely.ops import unary_union  # noqa: E402
 
+from dnfomp_nlp.astar import astar_trajectory  # noqa: E402
 from dnfomp_nlp.commonroad import (  # noqa: E402
     VANISH_DT,
     commonroad_to_dict,
     hole_free_pieces,
     load_commonroad,
 )
-from dnfomp_nlp.geometry import collision_mask  # noqa: E402
+from dnfomp_nlp.geometry import check_trajectory, collision_mask  # noqa: E402
 from dnfomp_nlp.scenario import Scenario, load_scenario  # noqa: E402
 
 DT = 0.1
@@ -263,3 +264,12 @@ def test_hole_free_pieces_keep_the_hole_out():
     pieces = hole_free_pieces(ring)
     assert all(not p.interiors for p in pieces)
     assert unary_union(pieces).symmetric_difference(ring).area < 1e-9
+
+
+def test_astar_initial_path_on_the_converted_road(road):
+    sc = load_commonroad(road)
+    traj = astar_trajectory(sc, n_poses=40)
+    assert check_trajectory(sc, traj, include_moving=False).collision_free
+    assert traj.poses[-1, :2] == pytest.approx([sc.goal.x, sc.goal.y])
+    # the road is straight: the path stays on it and is hardly longer than the straight line (70.1 m)
+    assert 70.0 < traj.length < 75.0
