@@ -1,0 +1,162 @@
+"""The NLP evaluates the shared cost terms, has the declared structure, and packs/unpacks losslessly."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from formulations import terms
+from formulations.nlp import NlpConfig, build_nlp, n_field_points
+from formulations.ops import NUMPY
+from formulations.problem import Problem, Weights, trajectory_cost
+
+N = 20
+SPEED = 40 / 3.6
+PROBLEM = Problem(start=(0.0, 0.0, 0.0), goal=(40.0, 5.0, 0.3), desired_speed=SPEED, max_curvature=0.2,
+                  bounds=(-10.0, -20.0, 60.0, 20.0), n_poses=N)
+W = Weights()
+
+
+def disc_field(k: int, centre=(20.0, 1.0), speed=0.5, radius=3.0) -> ca.Function:
+    """Analytic stand-in field: a smooth logit of a disc moving along +x at ``speed`` m/s."""
+    p = ca.SX.sym("P", 4, k)
+    d2 = (p[0, :] - centre[0] - speed * p[3, :]) ** 2 + (p[1, :] - centre[1]) ** 2
+    return ca.Function("disc", [p], [4.0 * (1.0 - d2 / radius**2)])
+
+
+def disc_numpy(pts: np.ndarray, centre=(20.0, 1.0), speed=0.5, radius=3.0) -> np.ndarray:
+    d2 = (pts[:, 0] - centre[0] - speed * pts[:, 3]) ** 2 + (pts[:, 1] - centre[1]) ** 2
+    return 4.0 * (1.0 - d2 / radius**2)
+
+
+def wiggly_poses(seed: int = 0) -> np.ndarray:
+    """A generic (infeasible) trajectory with the problem's end poses and increasing times."""
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0.0, 1.0, N)
+    x = 40.0 * s + rng.normal(0, 0.5, N)
+    y = 5.0 * s + rng.normal(0, 0.5, N)
+    th = 0.3 * s + rng.normal(0, 0.2, N)
+    t = np.cumsum(np.r_[0.0, rng.uniform(0.1, 0.4, N - 1)])
+    p = np.c_[x, y, th, t]
+    p[0, :3], p[-1, :3] = PROBLEM.start, PROBLEM.goal
+    return p
+
+
+def build(config: NlpConfig):
+    k = n_field_points(PROBLEM, config)
+    return build_nlp(PROBLEM, W, disc_field(k) if k else None, config)
+
+
+def numpy_segment_points(p: np.ndarray, u: float) -> np.ndarray:
+    return np.c_[terms.segment_points(NUMPY, p[:, 0], p[:, 1], p[:, 2], p[:, 3], u)]
+
+
+def test_pack_unpack_round_trip():
+    nlp = build(NlpConfig())
+    p = wiggly_poses()
+    z = nlp.pack(p)
+    assert z.shape == (nlp.nz,) == (4 * (N - 2) + 1,)
+    np.testing.assert_array_equal(nlp.unpack(z), p)
+    np.testing.assert_array_equal(nlp.pack(nlp.unpack(z)), z)
+    with pytest.raises(ValueError, match="shape"):
+        nlp.pack(p[:-1])
+
+
+@pytest.mark.parametrize("velocity", ["max_speed", "equality"])
+def test_objective_and_constraints_equal_the_numpy_terms(velocity):
+    config = NlpConfig(velocity=velocity, collision="constraint", segment_u=(0.3, 0.7))
+    nlp = build(config)
+    p = wiggly_poses(1)
+    x, y, th, t = p.T
+    z = nlp.pack(p)
+    f = W.dist * terms.smoothness(NUMPY, x, y, th, W.angle_weight)
+    f += W.time * terms.time_regularisation(NUMPY, t)
+    delta = terms.velocity_residual(NUMPY, x, y, th, t, PROBLEM.desired_speed)
+    if velocity == "max_speed":
+        f += W.vel * terms.velocity_loss(NUMPY, delta)
+    assert float(nlp.f(z)) == pytest.approx(f, rel=1e-12)
+    assert 0.5 * float(ca.sumsqr(nlp.residual(z))) == pytest.approx(f, rel=1e-12)
+    g = np.asarray(nlp.g(z)).ravel()
+    expected = {
+        "nonholonomic": terms.nonholonomic_residual(NUMPY, x, y, th),
+        "velocity": delta if velocity == "equality" else terms.speed_margin(NUMPY, x, y, t, SPEED),
+        "curvature": terms.curvature_margin(NUMPY, x, y, th, PROBLEM.max_curvature),
+        "forward": terms.forward_progress(NUMPY, x, y, th),
+        "dt": np.diff(t),
+        "collision": disc_numpy(np.vstack([p[1:-1]] + [numpy_segment_points(p, u) for u in (0.3, 0.7)])),
+    }
+    assert set(nlp.g_slices) == set(expected)
+    for name, value in expected.items():
+        np.testing.assert_allclose(g[nlp.g_slices[name]], value, rtol=1e-12, atol=1e-12, err_msg=name)
+    assert nlp.ng == g.size == sum(v.size for v in expected.values())
+
+
+def test_feasible_trajectory_objective_is_trajectory_cost():
+    """On a straight trajectory at the desired speed every constraint holds and f is the shared cost."""
+    problem = Problem(start=(0.0, 0.0, 0.0), goal=(50.0, 0.0, 0.0), desired_speed=10.0, max_curvature=0.2,
+                      bounds=(-10.0, -10.0, 60.0, 10.0), n_poses=N)
+    nlp = build_nlp(problem, W, None, NlpConfig(collision="none"))
+    xs = np.linspace(0, 50, N)
+    p = np.c_[xs, 0 * xs, 0 * xs, xs / 10.0]
+    z = nlp.pack(p)
+    assert nlp.violation(z) < 1e-9
+    assert float(nlp.f(z)) == pytest.approx(trajectory_cost(p, problem, W), rel=1e-12)
+
+
+def test_penalty_mode_adds_the_collision_term():
+    config = NlpConfig(collision="penalty")
+    nlp = build(config)
+    p = wiggly_poses(2)
+    z = nlp.pack(p)
+    smooth = float(build_nlp(PROBLEM, W, None, NlpConfig(collision="none")).f(z))
+    logits = disc_numpy(np.vstack([p[1:-1], numpy_segment_points(p, 0.5)]))
+    col = W.col * terms.collision_penalty(NUMPY, logits, W.softplus_beta)
+    assert float(nlp.f(z)) == pytest.approx(smooth + col, rel=1e-10)
+    assert "collision" not in nlp.g_slices
+
+
+def test_sparsity_is_local():
+    """Every constraint touches at most two neighbouring poses (+ the goal time); the GN Hessian is banded."""
+    nlp = build(NlpConfig())
+    z = nlp.pack(wiggly_poses(3))
+    jac = nlp.jac_g(z).sparsity()
+    assert jac.size() == (nlp.ng, nlp.nz)
+    assert max(len(jac.get_col()[jac.colind()[c]:jac.colind()[c + 1]]) for c in range(nlp.nz)) < 20
+    rows, cols = np.array(jac.get_triplet())
+    pose = np.minimum(cols // 4, N - 3)
+    for r in np.unique(rows):
+        span = pose[rows == r]
+        assert span.max() - span.min() <= 1
+    h = np.asarray(ca.DM(nlp.hess_gn(z)).full())
+    np.testing.assert_allclose(h, h.T, atol=1e-9)
+    assert np.linalg.eigvalsh(h).min() > -1e-8 * np.abs(h).max()
+    hr, hc = np.nonzero(h[:-1, :-1])
+    assert np.abs(hr // 4 - hc // 4).max() <= 2
+
+
+def test_gauss_newton_is_exact_for_linear_residuals():
+    """With the velocity as a constraint and no collision term, r(z) is linear except the heading wrap."""
+    nlp = build_nlp(PROBLEM, W, None, NlpConfig(velocity="equality", collision="none"))
+    z = nlp.pack(wiggly_poses(4))
+    exact = ca.Function("h", [nlp.z], [ca.hessian(nlp.f_expr, nlp.z)[0]])
+    np.testing.assert_allclose(ca.DM(nlp.hess_gn(z)).full(), ca.DM(exact(z)).full(), rtol=1e-9, atol=1e-6)
+
+
+def test_penalty_gn_hessian_is_psd():
+    nlp = build(NlpConfig(collision="penalty"))
+    h = np.asarray(ca.DM(nlp.hess_gn(nlp.pack(wiggly_poses(5)))).full())
+    assert np.linalg.eigvalsh(0.5 * (h + h.T)).min() > -1e-8 * np.abs(h).max()
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match="velocity"):
+        NlpConfig(velocity="fast")
+    with pytest.raises(ValueError, match="collision"):
+        NlpConfig(collision="maybe")
+    with pytest.raises(ValueError, match="segment_u"):
+        NlpConfig(segment_u=(1.0,))
+    with pytest.raises(ValueError, match="field function"):
+        build_nlp(PROBLEM, W, None, NlpConfig())
+    with pytest.raises(ValueError, match="4 x"):
+        build_nlp(PROBLEM, W, disc_field(5), NlpConfig())
