@@ -5,7 +5,7 @@ callable and torch; it never imports the scenario code.
 """
 
 from field.activations import ACTIVATIONS
-from field.export import FieldParityError, to_casadi
+from field.export import FieldParityError, check_field_parity, to_casadi
 from field.model import CollisionField, load_field, save_field
 from field.threads import DEFAULT_TORCH_THREADS, set_torch_threads
 
@@ -14,6 +14,7 @@ __all__ = [
     "DEFAULT_TORCH_THREADS",
     "CollisionField",
     "FieldParityError",
+    "check_field_parity",
     "load_field",
     "save_field",
     "set_torch_threads",

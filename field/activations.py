@@ -1,8 +1,8 @@
 """Activation registry shared by the torch model and both CasADi exports.
 
 Each activation carries three implementations that must agree: the torch one used in training,
-a float64 torch one returning the value and its first two derivatives (the fast export's batched
-derivative passes need them), and a CasADi one (the plain export mirrors the network with it).
+a float64 one returning the value and its first two derivatives in numpy (the fast export's
+batched derivative passes need them), and a CasADi one (the plain export mirrors the network with it).
 ReLU's second derivative is zero almost everywhere (and undefined at 0, where we take 0), so a
 ReLU field contributes curvature only through its input encoding; IPOPT still runs with it but the
 field part of the Lagrangian Hessian is then nearly empty.
@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 import torch
 
 # beta of the smooth softplus. Pre-activations of a trained normalised network are O(1); beta = 2
@@ -23,23 +24,44 @@ SOFTPLUS_BETA = 2.0
 
 @dataclass(frozen=True)
 class Activation:
-    """One activation: torch value (training), (value, d1, d2) in torch (fast export), CasADi value."""
+    """One activation: torch value (training), (value, d1, d2) in numpy (fast export), CasADi value."""
 
     name: str
     torch_fn: Callable[[torch.Tensor], torch.Tensor]
-    derivs: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+    # derivs(a, order) -> (value, d1, d2); order 0 returns (value, None, None)
+    derivs: Callable[..., tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
     casadi_fn: Callable[[ca.MX], ca.MX]
     zero_curvature: bool  # True when d2 == 0 everywhere: the fast Hessian skips the second-order pass
 
 
-def _relu_derivs(a):
-    d1 = (a > 0).to(a.dtype)
-    return torch.relu(a), d1, torch.zeros_like(a)
+def _relu_derivs(a, order=2):
+    if order == 0:
+        return np.maximum(a, 0), None, None
+    d1 = (a > 0).astype(a.dtype)
+    return a * d1, d1, np.zeros_like(a)
 
 
-def _softplus_derivs(a):
-    s = torch.sigmoid(SOFTPLUS_BETA * a)
-    return torch.nn.functional.softplus(a, beta=SOFTPLUS_BETA, threshold=1e9), s, SOFTPLUS_BETA * s * (1 - s)
+def _softplus_derivs(a, order=2):
+    # e = exp(-b|a|) in (0, 1]: softplus = max(a, 0) + log(1 + e) / b, never overflows; the
+    # logistic is 1/(1+e) for a >= 0 and e/(1+e) = 1 - 1/(1+e) for a < 0 (copysign, no branch);
+    # its derivative b s (1 - s) = b e / (1+e)^2 is the same for both signs.
+    e = np.abs(a)
+    e *= -SOFTPLUS_BETA
+    np.exp(e, out=e)
+    opl = e + 1
+    value = np.log(opl)
+    value *= 1 / SOFTPLUS_BETA
+    value += np.maximum(a, 0)
+    if order == 0:
+        return value, None, None
+    inv = 1 / opl
+    s = inv - 0.5
+    np.copysign(s, a, out=s)
+    s += 0.5
+    d2 = inv * inv
+    d2 *= e
+    d2 *= SOFTPLUS_BETA
+    return value, s, d2
 
 
 def _softplus_casadi(a):
@@ -47,16 +69,26 @@ def _softplus_casadi(a):
     return ca.fmax(a, 0) + ca.log1p(ca.exp(-SOFTPLUS_BETA * ca.fabs(a))) / SOFTPLUS_BETA
 
 
-def _tanh_derivs(a):
-    y = torch.tanh(a)
-    d1 = 1 - y * y
-    return y, d1, -2 * y * d1
+def _tanh_derivs(a, order=2):
+    y = np.tanh(a)
+    if order == 0:
+        return y, None, None
+    d1 = y * y
+    np.subtract(1, d1, out=d1)
+    d2 = y * d1
+    d2 *= -2
+    return y, d1, d2
 
 
-def _silu_derivs(a):
-    s = torch.sigmoid(a)
-    d1 = s + a * s * (1 - s)
-    d2 = s * (1 - s) * (2 + a * (1 - 2 * s))
+def _silu_derivs(a, order=2):
+    s = np.tanh(0.5 * a)  # the logistic 0.5 (1 + tanh(a / 2)), without overflow
+    s += 1
+    s *= 0.5
+    if order == 0:
+        return a * s, None, None
+    ss = s * (1 - s)
+    d1 = s + a * ss
+    d2 = ss * (2 + a * (1 - 2 * s))
     return a * s, d1, d2
 
 

@@ -20,6 +20,7 @@ the process: the cost is one copy of the weights (about 0.3 MB for 3 x 128) per 
 
 from __future__ import annotations
 
+import copy
 import ctypes
 from collections.abc import Callable
 
@@ -27,7 +28,7 @@ import casadi as ca
 import numpy as np
 import torch
 
-from field.kernels import FrozenField, evaluate, freeze
+from field.kernels import CachedEvaluator, FrozenField, freeze
 from field.model import CollisionField
 
 PARITY_TOL = 1e-6
@@ -54,13 +55,13 @@ def _plain_expression(ff: FrozenField, pmat: ca.MX) -> ca.MX:
     rows += [ca.cos(h * pmat[2, :]) for h in harm]
     rows += [ca.sin(h * pmat[2, :]) for h in harm]
     if ff.fourier is not None:
-        s = ca.mtimes(ca.DM(ff.fourier.numpy()), ca.vertcat(u, v))
+        s = ca.mtimes(ca.DM(ff.fourier), ca.vertcat(u, v))
         rows += [ca.sin(s), ca.cos(s)]
     h = ca.vertcat(*rows)
     for w, b in zip(ff.weights, ff.biases, strict=True):
-        a = ca.mtimes(ca.DM(w.numpy()), h) + ca.repmat(ca.DM(b.numpy()), 1, k)
+        a = ca.mtimes(ca.DM(w), h) + ca.repmat(ca.DM(b), 1, k)
         h = ff.act.casadi_fn(a)
-    return ca.mtimes(ca.DM(ff.w_out.numpy()).T, h) + ff.b_out
+    return ca.mtimes(ca.DM(ff.w_out).T, h) + ff.b_out
 
 
 def _plain_function(ff: FrozenField, k: int) -> ca.Function:
@@ -94,9 +95,9 @@ def _poses_from(arg: ca.DM) -> np.ndarray:
 class _Base(ca.Callback):
     """Common plumbing: fixed k, inputs are the pose matrix then nominal outputs of the parent."""
 
-    def __init__(self, name: str, ff: FrozenField, k: int, in_sp, out_sp, opts: dict | None = None):
+    def __init__(self, name: str, ev: CachedEvaluator, k: int, in_sp, out_sp, opts: dict | None = None):
         ca.Callback.__init__(self)
-        self.ff, self.k = ff, k
+        self.ev, self.k = ev, k
         self._in_sp, self._out_sp = in_sp, out_sp
         self._children = []  # derivative callbacks must outlive this one
         self.construct(name, dict(opts or {}))
@@ -117,36 +118,36 @@ class _Base(ca.Callback):
 class _FieldHess(_Base):
     """(P, logits, J) -> (dJ/dP in CasADi's (k*4k) x 4k layout, dJ/dlogits = 0)."""
 
-    def __init__(self, name, ff, k, opts=None):
+    def __init__(self, name, ev, k, opts=None):
         dense = ca.Sparsity.dense
         in_sp = [dense(4, k), dense(1, k), _jac_sparsity(k)]
         out_sp = [_hess_sparsity(k), ca.Sparsity(k * 4 * k, k)]
-        super().__init__(name, ff, k, in_sp, out_sp, opts)
+        super().__init__(name, ev, k, in_sp, out_sp, opts)
 
     def eval(self, arg):
-        _, _, hess = evaluate(self.ff, _poses_from(arg[0]), order=2)
+        hess = self.ev.hess(_poses_from(arg[0]))
         # nonzeros go column by column (column 4i+b, rows ordered by a): hess[i, a, b] at (i, b, a)
-        nz = hess.transpose(1, 2).reshape(-1).numpy()
+        nz = hess.transpose(0, 2, 1).reshape(-1)
         return [ca.DM(self._out_sp[0], nz), ca.DM(self._out_sp[1])]
 
 
 class _FieldJac(_Base):
     """(P, logits) -> J, the k x 4k block-row Jacobian of the logits."""
 
-    def __init__(self, name, ff, k, opts=None):
+    def __init__(self, name, ev, k, opts=None):
         dense = ca.Sparsity.dense
-        super().__init__(name, ff, k, [dense(4, k), dense(1, k)], [_jac_sparsity(k)], opts)
+        super().__init__(name, ev, k, [dense(4, k), dense(1, k)], [_jac_sparsity(k)], opts)
 
     def eval(self, arg):
-        _, grad = evaluate(self.ff, _poses_from(arg[0]), order=1)
+        grad = self.ev.grad(_poses_from(arg[0]))
         # nonzero of column 4i+a is grad[i, a]: row-major flattening of (k, 4)
-        return [ca.DM(self._out_sp[0], grad.reshape(-1).numpy())]
+        return [ca.DM(self._out_sp[0], grad.reshape(-1))]
 
     def has_jacobian(self):
         return True
 
     def get_jacobian(self, name, inames, onames, opts):
-        child = _FieldHess(name, self.ff, self.k, opts)
+        child = _FieldHess(name, self.ev, self.k, opts)
         self._children.append(child)
         return child
 
@@ -160,9 +161,9 @@ class _FieldJac(_Base):
 class _FieldValue(_Base):
     """P (4 x k) -> logits (1 x k), float64 from frozen weights."""
 
-    def __init__(self, name, ff, k, opts=None):
+    def __init__(self, name, ev, k, opts=None):
         dense = ca.Sparsity.dense
-        super().__init__(name, ff, k, [dense(4, k)], [dense(1, k)], opts)
+        super().__init__(name, ev, k, [dense(4, k)], [dense(1, k)], opts)
 
     def get_name_in(self, i):
         return "P"
@@ -171,14 +172,14 @@ class _FieldValue(_Base):
         return "logits"
 
     def eval(self, arg):
-        (value,) = evaluate(self.ff, _poses_from(arg[0]), order=0)
-        return [ca.DM(value.numpy()[None, :])]
+        value = self.ev.value(_poses_from(arg[0]))
+        return [ca.DM(value[None, :])]
 
     def has_jacobian(self):
         return True
 
     def get_jacobian(self, name, inames, onames, opts):
-        child = _FieldJac(name, self.ff, self.k, opts)
+        child = _FieldJac(name, self.ev, self.k, opts)
         self._children.append(child)
         return child
 
@@ -195,12 +196,15 @@ def _pin(obj) -> None:
 
 
 def _fast_function(ff: FrozenField, k: int) -> ca.Function:
-    cb = _FieldValue(FUNCTION_NAME, ff, k)
+    cb = _FieldValue(FUNCTION_NAME, CachedEvaluator(ff), k)
     _pin(cb)
     return cb
 
 
-FORMS: dict[str, Callable[[FrozenField, int], ca.Function]] = {"plain": _plain_function, "fast": _fast_function}
+FORMS: dict[str, Callable[[FrozenField, int], ca.Function]] = {
+    "plain": _plain_function,
+    "fast": _fast_function,
+}
 
 
 def to_casadi(model: CollisionField, k: int, form: str = "fast") -> ca.Function:
@@ -216,3 +220,102 @@ def to_casadi(model: CollisionField, k: int, form: str = "fast") -> ca.Function:
     if int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer number of poses, got {k!r}")
     return FORMS[form](freeze(model), int(k))
+
+
+# ---------------------------------------------------------------------------------------------
+# parity check
+
+
+def _random_poses(model: CollisionField, n: int, seed: int) -> np.ndarray:
+    """``(n, 4)`` poses uniform over the model's bounds, theta in [-2 pi, 2 pi], t over t_range."""
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = model.config["bounds"]
+    t0, t1 = model.config["t_range"]
+    lo = np.array([xmin, ymin, -2 * np.pi, t0])
+    hi = np.array([xmax, ymax, 2 * np.pi, t1])
+    return lo + (hi - lo) * rng.random((n, 4))
+
+
+def _torch_reference(model: CollisionField, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Values (n,) and gradients (n, 4) of a float64 copy of the torch model (autograd)."""
+    ref = copy.deepcopy(model).to(torch.float64).eval()
+    p = torch.tensor(poses, dtype=torch.float64, requires_grad=True)
+    out = ref(p)
+    (grad,) = torch.autograd.grad(out.sum(), p)  # poses are independent: the sum's gradient is per pose
+    return out.detach().numpy(), grad.numpy()
+
+
+def _casadi_derivatives(fun: ca.Function, k: int, with_hess: bool) -> ca.Function:
+    """P -> (values 1 x k, Jacobian k x 4k[, Hessian of the summed logits 4k x 4k])."""
+    pmat = ca.MX.sym("P", 4, k)
+    out = fun(pmat)
+    outs = [out, ca.jacobian(out, pmat)]
+    if with_hess:
+        outs.append(ca.hessian(ca.sum2(out), pmat)[0])
+    return ca.Function("parity", [pmat], outs)
+
+
+def check_field_parity(
+    model: CollisionField,
+    n: int = 1000,
+    k: int = 100,
+    seed: int = 0,
+    tol: float = PARITY_TOL,
+    functions: dict[str, ca.Function] | None = None,
+) -> dict[str, float]:
+    """Compare torch (float64 copy, autograd) with the CasADi exports on random poses.
+
+    Checks values and gradients of every form against torch and the fast form's Hessian blocks
+    against the plain form's (CasADi AD). ``n`` poses are drawn uniformly within the model's bounds
+    and t_range (theta over two turns), in ``ceil(n / k)`` calls of ``k`` poses.
+
+    Args:
+        functions: exports to check instead of fresh ``to_casadi(model, k, form)`` ones, by form name
+            (lets a caller check a function it already holds).
+
+    Returns:
+        ``{"<form>_value": max |diff|, "<form>_grad": ..., "fast_hess_vs_plain": ..., "max": ...}``.
+
+    Raises:
+        FieldParityError (a ValueError) if any difference exceeds ``tol``.
+    """
+    if n < 1 or k < 1:
+        raise ValueError(f"n and k must be positive, got n={n}, k={k}")
+    funs = {form: to_casadi(model, k, form) for form in FORMS}
+    funs.update(functions or {})
+    unknown = set(funs) - set(FORMS)
+    if unknown:
+        raise ValueError(f"unknown forms {sorted(unknown)}; choose among {sorted(FORMS)}")
+    n_calls = -(-n // k)
+    poses = _random_poses(model, n_calls * k, seed)
+    ref_val, ref_grad = _torch_reference(model, poses)
+    report: dict[str, float] = {}
+    hessians: dict[str, list[np.ndarray]] = {}
+    for form, fun in funs.items():
+        deriv = _casadi_derivatives(fun, k, with_hess="fast" in funs and "plain" in funs)
+        dv = dg = 0.0
+        hessians[form] = []
+        for c in range(n_calls):
+            chunk = slice(c * k, (c + 1) * k)
+            res = deriv(poses[chunk].T)
+            val = np.asarray(res[0]).ravel()
+            jac = np.asarray(ca.densify(res[1]))
+            grad = np.stack([jac[i, 4 * i : 4 * i + 4] for i in range(k)])
+            dv = max(dv, float(np.max(np.abs(val - ref_val[chunk]))))
+            dg = max(dg, float(np.max(np.abs(grad - ref_grad[chunk]))))
+            if len(res) > 2:
+                hessians[form].append(np.asarray(ca.densify(res[2])))
+        report[f"{form}_value"] = dv
+        report[f"{form}_grad"] = dg
+    if hessians.get("fast") and hessians.get("plain"):
+        report["fast_hess_vs_plain"] = max(
+            float(np.max(np.abs(a - b))) for a, b in zip(hessians["fast"], hessians["plain"], strict=True)
+        )
+    report["max"] = max(report.values())
+    bad = {key: v for key, v in report.items() if key != "max" and not v <= tol}
+    if bad:
+        raise FieldParityError(
+            f"CasADi export differs from the torch field by more than {tol:g}: "
+            + ", ".join(f"{key}={v:.3g}" for key, v in bad.items())
+        )
+    return report

@@ -2,24 +2,39 @@
 
 These are the fast export's numerics. Each pose's logit depends only on its own 4 inputs, so the
 gradient is one 4-vector per pose and the Hessian one 4 x 4 block per pose. Everything is written
-as batched matrix products over all K poses at once (torch float64 on the CPU, thread count from
-``field.set_torch_threads``):
+as batched products over all K poses at once:
 
 - forward: ``a_l = h_{l-1} W_l^T + b_l``, ``h_l = s(a_l)``;
 - reverse: ``da_l = s'(a_l) * dh_l``, ``dh_{l-1} = da_l W_l``;
-- Hessian by forward-over-reverse with the 4 input directions as tangents: tangents ``Ta_l`` of the
-  pre-activations and ``Tda_l`` of the adjoints, ``Tda_l = s''(a_l) Ta_l dh_l + s'(a_l) Tdh_l``;
-  the block is ``Tdz Jz^T`` plus the encoding's own curvature contracted with the adjoint ``dz``.
+- Hessian: forward tangents ``Ta_l`` of the pre-activations along the 4 pose directions, then
+  ``sum_l Ta_l diag(s''(a_l) * dh_l) Ta_l^T`` plus the encoding's own curvature contracted with the
+  feature adjoint ``dz`` (see :func:`_network_curvature`).
+
+Element-wise work is numpy (its exp/tanh are several times faster than torch's in float64 here);
+matrix products go through torch (zero-copy views) so that their thread count is the package's
+``set_torch_threads`` setting rather than OpenBLAS's default of one thread per core.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from field.activations import Activation
 from field.model import CollisionField
+
+
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for 2-D float64 arrays, on torch's (thread-controlled) BLAS."""
+    return (torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(b)).numpy()
+
+
+def _bmm(t: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(K, 4, n) @ (n, m) -> (K, 4, m)`` as one matrix product."""
+    k, d, n = t.shape
+    return _mm(t.reshape(k * d, n), b).reshape(k, d, -1)
 
 
 @dataclass(frozen=True)
@@ -30,11 +45,12 @@ class FrozenField:
     centre: tuple[float, float, float]
     scale: tuple[float, float, float]
     dynamic: bool
-    harmonics: torch.Tensor  # (H,)
-    fourier: torch.Tensor | None  # (m, 2)
-    weights: tuple[torch.Tensor, ...]  # each (out, in)
-    biases: tuple[torch.Tensor, ...]  # each (out,)
-    w_out: torch.Tensor  # (n_last,)
+    harmonics: np.ndarray  # (H,)
+    fourier: np.ndarray | None  # (m, 2)
+    weights: tuple[np.ndarray, ...]  # each (out, in)
+    weights_t: tuple[np.ndarray, ...]  # each (in, out), contiguous, for the forward products
+    biases: tuple[np.ndarray, ...]  # each (out,)
+    w_out: np.ndarray  # (n_last,)
     b_out: float
 
     @property
@@ -47,11 +63,12 @@ class FrozenField:
 
 
 def freeze(model: CollisionField) -> FrozenField:
-    """Detach the model's parameters into a float64 :class:`FrozenField`."""
+    """Copy the model's parameters into a float64 :class:`FrozenField`."""
 
     def f64(t):
-        return t.detach().to(torch.float64).clone()
+        return np.array(t.detach().cpu().numpy(), dtype=np.float64)
 
+    weights = tuple(f64(lin.weight) for lin in model.layers)
     return FrozenField(
         act=model.act,
         centre=tuple(float(c) for c in model.centre),
@@ -59,14 +76,15 @@ def freeze(model: CollisionField) -> FrozenField:
         dynamic=model.dynamic,
         harmonics=f64(model.harmonics),
         fourier=None if model.fourier is None else f64(model.fourier.weight),
-        weights=tuple(f64(lin.weight) for lin in model.layers),
+        weights=weights,
+        weights_t=tuple(np.ascontiguousarray(w.T) for w in weights),
         biases=tuple(f64(lin.bias) for lin in model.layers),
         w_out=f64(model.out.weight[0]),
         b_out=float(model.out.bias.detach()[0]),
     )
 
 
-def _encode(ff: FrozenField, p: torch.Tensor, with_jac: bool):
+def _encode(ff: FrozenField, p: np.ndarray, with_jac: bool):
     """Features z (K, nz) and, if asked, their input tangents Tz (K, 4, nz) and pieces for curvature."""
     k = p.shape[0]
     u = (p[:, 0] - ff.centre[0]) * ff.scale[0]
@@ -75,18 +93,17 @@ def _encode(ff: FrozenField, p: torch.Tensor, with_jac: bool):
     if ff.dynamic:
         cols.append(((p[:, 3] - ff.centre[2]) * ff.scale[2])[:, None])
     ht = p[:, 2:3] * ff.harmonics
-    cos_h, sin_h = torch.cos(ht), torch.sin(ht)
+    cos_h, sin_h = np.cos(ht), np.sin(ht)
     cols += [cos_h, sin_h]
     sin_s = cos_s = None
     if ff.fourier is not None:
-        s = torch.stack([u, v], dim=1) @ ff.fourier.T
-        sin_s, cos_s = torch.sin(s), torch.cos(s)
+        s = np.stack([u, v], axis=1) @ ff.fourier.T
+        sin_s, cos_s = np.sin(s), np.cos(s)
         cols += [sin_s, cos_s]
-    z = torch.cat(cols, dim=1)
+    z = np.concatenate(cols, axis=1)
     if not with_jac:
         return z, None, None
-    nz = z.shape[1]
-    tz = torch.zeros(k, 4, nz, dtype=p.dtype)
+    tz = np.zeros((k, 4, z.shape[1]))
     tz[:, 0, 0] = ff.scale[0]
     tz[:, 1, 1] = ff.scale[1]
     c0 = 2
@@ -107,12 +124,12 @@ def _encode(ff: FrozenField, p: torch.Tensor, with_jac: bool):
     return z, tz, (c0, cos_h, sin_h, sin_s, cos_s)
 
 
-def _encoding_curvature(ff: FrozenField, dz: torch.Tensor, pieces) -> torch.Tensor:
+def _encoding_curvature(ff: FrozenField, dz: np.ndarray, pieces) -> np.ndarray:
     """sum_j dz_j * Hessian(z_j) wrt the pose, (K, 4, 4); only theta-theta and the (x, y) block."""
     c0, cos_h, sin_h, sin_s, cos_s = pieces
     nh = ff.n_harmonics
     h2 = ff.harmonics**2
-    out = torch.zeros(dz.shape[0], 4, 4, dtype=dz.dtype)
+    out = np.zeros((dz.shape[0], 4, 4))
     out[:, 2, 2] = -((dz[:, c0 : c0 + nh] * cos_h + dz[:, c0 + nh : c0 + 2 * nh] * sin_h) @ h2)
     if ff.fourier is not None:
         f0, m = c0 + 2 * nh, ff.n_fourier
@@ -125,56 +142,128 @@ def _encoding_curvature(ff: FrozenField, dz: torch.Tensor, pieces) -> torch.Tens
     return out
 
 
+@dataclass(frozen=True)
+class FirstOrder:
+    """Value, gradient and what the second-order pass reuses, for one batch of poses."""
+
+    value: np.ndarray  # (K,)
+    grad: np.ndarray  # (K, 4)
+    tz: np.ndarray  # (K, 4, nz) input tangents of the features
+    pieces: tuple  # encoding terms for its curvature
+    dz: np.ndarray  # (K, nz) adjoint of the features
+    d1s: tuple[np.ndarray, ...]  # s'(a_l), each (K, n_l)
+    d2s: tuple[np.ndarray, ...]  # s''(a_l)
+    dhs: tuple[np.ndarray, ...]  # adjoint of each layer's output
+
+
+def _as_poses(poses) -> np.ndarray:
+    p = np.asarray(poses, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 4:
+        raise ValueError(f"poses must have shape (K, 4) with columns x, y, theta, t; got {p.shape}")
+    return p
+
+
+def field_value(ff: FrozenField, poses) -> np.ndarray:
+    """``(K,)`` logits at ``(K, 4)`` poses; the activations' derivatives are not computed."""
+    h, _, _ = _encode(ff, _as_poses(poses), with_jac=False)
+    for wt, b in zip(ff.weights_t, ff.biases, strict=True):
+        a = _mm(h, wt)
+        a += b
+        h, _, _ = ff.act.derivs(a, 0)
+    return h @ ff.w_out + ff.b_out
+
+
+def first_order(ff: FrozenField, poses) -> FirstOrder:
+    """Forward pass with activation derivatives, then the batched reverse pass."""
+    p = _as_poses(poses)
+    z, tz, pieces = _encode(ff, p, with_jac=True)
+    d1s, d2s = [], []
+    h = z
+    for wt, b in zip(ff.weights_t, ff.biases, strict=True):
+        a = _mm(h, wt)
+        a += b
+        h, d1, d2 = ff.act.derivs(a, 2)
+        d1s.append(d1)
+        d2s.append(d2)
+    value = h @ ff.w_out + ff.b_out
+    dh = np.broadcast_to(ff.w_out, (p.shape[0], ff.w_out.shape[0]))
+    dhs = []
+    for w, d1 in zip(reversed(ff.weights), reversed(d1s), strict=True):
+        dhs.append(dh)
+        dh = _mm(d1 * dh, w)
+    dhs.reverse()  # dhs[l]: adjoint of the output of layer l
+    grad = np.einsum("kaj,kj->ka", tz, dh)
+    return FirstOrder(value, grad, tz, pieces, dh, tuple(d1s), tuple(d2s), tuple(dhs))
+
+
+def second_order(ff: FrozenField, fo: FirstOrder) -> np.ndarray:
+    """``(K, 4, 4)`` per-pose Hessian blocks from a :class:`FirstOrder` of the same poses."""
+    hess = _encoding_curvature(ff, fo.dz, fo.pieces)
+    if not ff.act.zero_curvature:
+        hess += _network_curvature(ff, fo.tz, fo.d1s, fo.d2s, fo.dhs)
+    return hess
+
+
 def evaluate(ff: FrozenField, poses, order: int = 0):
-    """Logits and derivatives of a frozen field at ``(K, 4)`` poses (numpy or tensor, float64).
+    """Logits and derivatives of a frozen field at ``(K, 4)`` poses, float64.
 
     Returns ``(value (K,),)`` for order 0, ``(value, grad (K, 4))`` for 1 and
-    ``(value, grad, hess (K, 4, 4))`` for 2, all float64 torch tensors.
+    ``(value, grad, hess (K, 4, 4))`` for 2, all numpy float64.
     """
     if order not in (0, 1, 2):
         raise ValueError(f"order must be 0, 1 or 2, got {order}")
-    p = torch.as_tensor(poses, dtype=torch.float64)
-    with torch.no_grad():
-        z, tz, pieces = _encode(ff, p, with_jac=order > 0)
-        pre, d1s, d2s = [], [], []
-        h = z
-        for w, b in zip(ff.weights, ff.biases, strict=True):
-            a = torch.addmm(b, h, w.T)
-            h, d1, d2 = ff.act.derivs(a)
-            pre.append(a)
-            d1s.append(d1)
-            d2s.append(d2)
-        value = h @ ff.w_out + ff.b_out
-        if order == 0:
-            return (value,)
-        dh = ff.w_out.expand(p.shape[0], -1)
-        dhs = []
-        for w, d1 in zip(reversed(ff.weights), reversed(d1s), strict=True):
-            dhs.append(dh)
-            dh = (d1 * dh) @ w
-        dhs.reverse()  # dhs[l]: adjoint of the output of layer l
-        dz = dh
-        grad = torch.einsum("kaj,kj->ka", tz, dz)
-        if order == 1:
-            return value, grad
-        hess = _encoding_curvature(ff, dz, pieces)
-        if not ff.act.zero_curvature:
-            hess = hess + _network_curvature(ff, tz, d1s, d2s, dhs)
-        return value, grad, hess
+    if order == 0:
+        return (field_value(ff, poses),)
+    fo = first_order(ff, poses)
+    if order == 1:
+        return fo.value, fo.grad
+    return fo.value, fo.grad, second_order(ff, fo)
 
 
-def _network_curvature(ff, tz, d1s, d2s, dhs) -> torch.Tensor:
-    """Tdz Jz^T: the network's own second-order part of the per-pose Hessian, (K, 4, 4)."""
-    ta = tz @ ff.weights[0].T  # (K, 4, n1)
-    tas = []
+class CachedEvaluator:
+    """A frozen field with a one-batch memory of its first-order pass.
+
+    CasADi asks for the Jacobian (sometimes twice) and then the Hessian at the same poses; keeping
+    the last batch's first-order pass lets the Hessian reuse the forward and reverse work. The memory
+    is keyed on the exact bytes of the poses, so a different batch always recomputes.
+    """
+
+    def __init__(self, ff: FrozenField):
+        self.ff = ff
+        self._key: bytes | None = None
+        self._fo: FirstOrder | None = None
+
+    def value(self, poses: np.ndarray) -> np.ndarray:
+        return field_value(self.ff, poses)
+
+    def first(self, poses: np.ndarray) -> FirstOrder:
+        key = np.ascontiguousarray(poses, dtype=np.float64).tobytes()
+        if key != self._key:
+            self._fo = first_order(self.ff, poses)
+            self._key = key
+        return self._fo
+
+    def grad(self, poses: np.ndarray) -> np.ndarray:
+        return self.first(poses).grad
+
+    def hess(self, poses: np.ndarray) -> np.ndarray:
+        return second_order(self.ff, self.first(poses))
+
+
+def _network_curvature(ff, tz, d1s, d2s, dhs) -> np.ndarray:
+    """The network's own second-order part of the per-pose Hessian, (K, 4, 4).
+
+    For an MLP the Hessian of the output with respect to its input is exactly
+    ``sum_l Ja_l^T diag(s''(a_l) * dh_l) Ja_l`` with ``Ja_l`` the Jacobian of layer l's
+    pre-activation (the linear maps contribute no curvature). With the 4 pose directions as
+    forward tangents ``Ta_l = Ja_l Jz`` this needs only the forward tangent products, half the
+    work of forward-over-reverse.
+    """
+    ta = _bmm(tz, ff.weights_t[0])  # (K, 4, n1)
+    hess = np.zeros((tz.shape[0], 4, 4))
     for i, d1 in enumerate(d1s):
-        tas.append(ta)
+        c = d2s[i] * dhs[i]
+        hess += np.matmul(ta * c[:, None, :], ta.transpose(0, 2, 1))
         if i + 1 < len(d1s):
-            ta = (d1[:, None, :] * ta) @ ff.weights[i + 1].T
-    tdh = None  # the output adjoint w_out is constant, so its tangent is zero
-    for i in reversed(range(len(d1s))):
-        tda = d2s[i][:, None, :] * tas[i] * dhs[i][:, None, :]
-        if tdh is not None:
-            tda = tda + d1s[i][:, None, :] * tdh
-        tdh = tda @ ff.weights[i]
-    return tdh @ tz.transpose(1, 2)
+            ta = _bmm(d1[:, None, :] * ta, ff.weights_t[i + 1])
+    return hess

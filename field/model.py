@@ -84,7 +84,11 @@ class CollisionField(nn.Module):
         self.n_harmonics = int(theta_harmonics)
         self.n_fourier = int(fourier_features)
         # normalisation u = (x - centre) * scale, scale = 2 / width
-        self.centre = ((bounds[0] + bounds[2]) / 2, (bounds[1] + bounds[3]) / 2, (t_range[0] + t_range[1]) / 2)
+        self.centre = (
+            (bounds[0] + bounds[2]) / 2,
+            (bounds[1] + bounds[3]) / 2,
+            (t_range[0] + t_range[1]) / 2,
+        )
         self.scale = (2 / (bounds[2] - bounds[0]), 2 / (bounds[3] - bounds[1]), 2 / (t_range[1] - t_range[0]))
         self.register_buffer("harmonics", torch.arange(1, self.n_harmonics + 1, dtype=torch.float32))
 
@@ -111,7 +115,9 @@ class CollisionField(nn.Module):
     def encode(self, poses: torch.Tensor) -> torch.Tensor:
         """Encode ``(K, 4)`` poses into ``(K, n_features)`` network inputs (see module docstring)."""
         if poses.ndim != 2 or poses.shape[1] != 4:
-            raise ValueError(f"poses must have shape (K, 4) with columns x, y, theta, t; got {tuple(poses.shape)}")
+            raise ValueError(
+                f"poses must have shape (K, 4) with columns x, y, theta, t; got {tuple(poses.shape)}"
+            )
         dtype = self.out.weight.dtype
         poses = poses.to(dtype)
         u = (poses[:, 0:1] - self.centre[0]) * self.scale[0]
