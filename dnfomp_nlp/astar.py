@@ -1,0 +1,205 @@
+"""Grid-search initial trajectory: shortest 8-connected path on an inflated occupancy grid.
+
+The grid's node at a cell centre is free when a disc of radius ``ego.width / 2 + margin`` around
+it lies in free space: inside the bounds, off every static polygon and, when given, inside the
+drivable area (exact distances from shapely geometry, not a rasterisation). Diagonal moves need
+both orthogonal neighbours free, so the path never squeezes between two occupied cells.
+
+Shortest paths come from ``scipy.sparse.csgraph.dijkstra`` on the graph of free cells (C speed;
+the whole grid is searched once, which for a 300 x 300 m map at 0.5 m takes a fraction of a
+second). The cell path is then shortened by line-of-sight shortcuts through free cells (the 8-
+connected staircase is not a useful initial guess), resampled at uniform arc length, and given
+headings from the path direction and times at the desired speed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from dnfomp_nlp.geometry import _static, _truncated_sdf
+from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+
+_STEPS = ((1, 0), (0, 1), (1, 1), (1, -1))  # the other four are their reverses
+
+
+def free_grid(scenario, resolution: float = 0.5, inflation: float = 1.45):
+    """Inflated occupancy: a cell is free when a disc of radius ``inflation`` (m) at its centre
+    lies in free space.
+
+    Returns ``(free (nx, ny) bool, xs (nx,), ys (ny,))`` with the cell centres in m.
+    """
+    if not (resolution > 0 and math.isfinite(resolution)):
+        raise ValueError(f"resolution must be a positive number of metres, got {resolution}")
+    xmin, ymin, xmax, ymax = scenario.bounds
+    nx = int(math.floor((xmax - xmin) / resolution))
+    ny = int(math.floor((ymax - ymin) / resolution))
+    if nx < 2 or ny < 2:
+        raise ValueError(f"resolution {resolution} m is too coarse for bounds {list(scenario.bounds)}")
+    xs = xmin + (np.arange(nx) + 0.5) * resolution
+    ys = ymin + (np.arange(ny) + 0.5) * resolution
+    need = float(inflation)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    edge = np.minimum.reduce([gx - xmin, xmax - gx, gy - ymin, ymax - gy])
+    free = edge > need
+    for region in _static(scenario).regions:
+        free &= _truncated_sdf(region.geom, xs, ys, cutoff=need + 1.0) > need
+    return free, xs, ys
+
+
+def _graph(free: np.ndarray, h: float):
+    """Symmetric 8-connected graph (CSR) of the free cells and the cell -> node id map (-1 occupied)."""
+    nx, ny = free.shape
+    ids = np.full(free.shape, -1, dtype=np.int64)
+    ids[free] = np.arange(int(free.sum()))
+    rows, cols, wts = [], [], []
+    for di, dj in _STEPS:
+        src_i = slice(max(0, -di), nx - max(0, di))
+        src_j = slice(max(0, -dj), ny - max(0, dj))
+        dst_i = slice(max(0, di), nx + min(0, di))
+        dst_j = slice(max(0, dj), ny + min(0, dj))
+        ok = free[src_i, src_j] & free[dst_i, dst_j]
+        if di and dj:  # no corner cutting: both orthogonal neighbours must be free too
+            ok &= free[dst_i, src_j] & free[src_i, dst_j]
+        src = ids[src_i, src_j][ok]
+        dst = ids[dst_i, dst_j][ok]
+        w = h * (math.sqrt(2.0) if di and dj else 1.0)
+        rows += [src, dst]
+        cols += [dst, src]
+        wts.append(np.full(2 * src.size, w))
+    n = int(free.sum())
+    g = csr_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    return g, ids
+
+
+def _nearest_free(free: np.ndarray, xs: np.ndarray, ys: np.ndarray, x: float, y: float, what: str,
+                  radius: float) -> tuple[int, int]:
+    h = xs[1] - xs[0]
+    i = int(np.clip(np.rint((x - xs[0]) / h), 0, xs.size - 1))
+    j = int(np.clip(np.rint((y - ys[0]) / h), 0, ys.size - 1))
+    if free[i, j]:
+        return i, j
+    r = int(math.ceil(radius / h))
+    i0, i1, j0, j1 = max(0, i - r), min(xs.size, i + r + 1), max(0, j - r), min(ys.size, j + r + 1)
+    win = free[i0:i1, j0:j1]
+    if not win.any():
+        raise ValueError(
+            f"no A* path: the {what} ({x:.2f}, {y:.2f}) has no cell with room for the car within {radius} m"
+        )
+    wi, wj = np.nonzero(win)
+    d = np.hypot(xs[i0 + wi] - x, ys[j0 + wj] - y)
+    k = int(np.argmin(d))
+    return i0 + int(wi[k]), j0 + int(wj[k])
+
+
+def _segment_free(free, xs, ys, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Which segments a -> b[j] (b: (M, 2)) stay on free cells (sampled at a quarter cell)."""
+    h = xs[1] - xs[0]
+    lengths = np.hypot(b[:, 0] - a[0], b[:, 1] - a[1])
+    m = max(2, int(math.ceil(lengths.max() / (0.25 * h))) + 1)
+    u = np.linspace(0.0, 1.0, m)
+    px = a[0] + u[None, :] * (b[:, 0:1] - a[0])
+    py = a[1] + u[None, :] * (b[:, 1:2] - a[1])
+    i = np.clip(np.rint((px - xs[0]) / h).astype(np.int64), 0, xs.size - 1)
+    j = np.clip(np.rint((py - ys[0]) / h).astype(np.int64), 0, ys.size - 1)
+    return free[i, j].all(axis=1)
+
+
+def _shortcut(points: np.ndarray, free, xs, ys, window: int = 600) -> np.ndarray:
+    """Greedy line-of-sight simplification: from each kept point jump to the furthest visible one."""
+    keep = [0]
+    a = 0
+    n = points.shape[0]
+    while a < n - 1:
+        cand = np.arange(a + 1, min(n, a + 1 + window))
+        vis = _segment_free(free, xs, ys, points[a], points[cand])
+        nxt = int(cand[np.flatnonzero(vis)[-1]]) if vis.any() else a + 1
+        keep.append(nxt)
+        a = nxt
+    return points[keep]
+
+
+def _resample(poly: np.ndarray, n: int) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
+    sq = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(sq, s, poly[:, 0]), np.interp(sq, s, poly[:, 1])], axis=1)
+
+
+def _headings(xy: np.ndarray, theta0: float, theta1: float, smooth: int = 2) -> np.ndarray:
+    d = np.gradient(xy, axis=0)
+    th = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    if smooth > 0 and th.size > 2 * smooth + 1:
+        k = 2 * smooth + 1
+        padded = np.concatenate([np.full(smooth, th[0]), th, np.full(smooth, th[-1])])
+        th = np.convolve(padded, np.ones(k) / k, mode="valid")
+    # the ends are the fixed start and goal headings, on the branch nearest their neighbours
+    th[0] = th[1] + wrap_angle(theta0 - th[1])
+    th[-1] = th[-2] + wrap_angle(theta1 - th[-2])
+    return th
+
+
+def _search(scenario, resolution: float, inflation: float):
+    """Shortest free-cell polyline (P, 2) from start to goal, or None when they do not connect."""
+    free, xs, ys = free_grid(scenario, resolution, inflation)
+    st, gl = scenario.start, scenario.goal
+    reach = scenario.ego.length
+    try:
+        si, sj = _nearest_free(free, xs, ys, st.x, st.y, "start", reach)
+        gi, gj = _nearest_free(free, xs, ys, gl.x, gl.y, "goal", reach)
+    except ValueError:
+        return None
+    graph, ids = _graph(free, xs[1] - xs[0])
+    s_id, g_id = int(ids[si, sj]), int(ids[gi, gj])
+    dist, pred = dijkstra(graph, directed=True, indices=s_id, return_predecessors=True)
+    if not np.isfinite(dist[g_id]):
+        return None
+    chain = [g_id]
+    while chain[-1] != s_id:
+        chain.append(int(pred[chain[-1]]))
+    fi, fj = np.nonzero(free)
+    order = np.array(chain[::-1])
+    cells = np.stack([xs[fi[order]], ys[fj[order]]], axis=1)
+    poly = np.concatenate([[[st.x, st.y]], cells, [[gl.x, gl.y]]])
+    step = np.hypot(*np.diff(poly, axis=0).T)
+    poly = poly[np.concatenate([[True], step > 1e-9])]
+    if poly.shape[0] < 2:
+        raise ValueError("start and goal positions coincide; nothing to plan")
+    return _shortcut(poly, free, xs, ys)
+
+
+def astar_trajectory(scenario, n_poses: int = 100, resolution: float = 0.5,
+                     margin: float = 0.5) -> Trajectory:
+    """Shortest grid path from start to goal as a Trajectory of ``n_poses`` poses.
+
+    The search first keeps the car's whole circumscribed disc (plus half a cell diagonal) off the
+    static map, so the path is collision-free at any heading, corners included; where that
+    leaves no way through (narrow lanes, e.g. CommonRoad lanelets), it falls back to a disc of
+    half the car's width plus ``margin`` (m). ``resolution`` (m) is the cell size.
+    Poses are uniform in arc length, headings follow the path direction (lightly smoothed; the
+    first and last are exactly the start and goal headings), times are arc length over the
+    desired speed. Raises ValueError when no path exists.
+    """
+    if int(n_poses) != n_poses or n_poses < 2:
+        raise ValueError(f"n_poses must be an integer >= 2, got {n_poses}")
+    ego = scenario.ego
+    safe = 0.5 * math.hypot(ego.length, ego.width) + resolution * math.sqrt(0.5)
+    tight = 0.5 * ego.width + margin
+    poly = None
+    for inflation in sorted({safe, tight}, reverse=True):
+        poly = _search(scenario, resolution, inflation)
+        if poly is not None:
+            break
+    st, gl = scenario.start, scenario.goal
+    if poly is None:
+        raise ValueError(
+            f"no A* path from start ({st.x:.1f}, {st.y:.1f}) to goal ({gl.x:.1f}, {gl.y:.1f}) in "
+            f"scenario {scenario.name!r}: free space with room for half the car's width "
+            f"({0.5 * ego.width} m) plus margin {margin} m does not connect them"
+        )
+    xy = _resample(poly, int(n_poses))
+    theta = _headings(xy, st.theta, gl.theta)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    return Trajectory(xy[:, 0], xy[:, 1], theta, s / ego.desired_speed)
