@@ -111,9 +111,13 @@ class FollowerConfig:
     lookahead_gain [s], lookahead_max [m]: pure pursuit look-ahead ``clip(min + gain * v, min, max)``
     (tuning, not from a source). position_gain [1/s]: speed command ``v_plan + k_s * e_s`` from the
     along-track error e_s (m, plan minus actual at the same time). speed_gain [1/s]: acceleration
-    command ``a_plan + k_v (v_cmd - v)``. max_speed_surplus [m/s]: the follower never commands more
-    than the planned speed plus this while catching up, 3 m/s (ASSUMPTION). settle_time [s]: extra
-    time simulated after the plan's end, the reference then holds the goal. initial_speed [m/s]:
+    command ``a_plan + k_v (v_cmd - v)``. Catching up is capped by place, like a driver who knows
+    the road ahead: ``v_cmd <= min(speed_ratio * v_plan(s), v_ahead) + creep_speed`` at the car's
+    place s, where ``v_ahead`` is the least of ``sqrt(v_plan(s')^2 + 2 b (s' - s - d_react))`` over
+    the visible plan ahead (never below v_plan(s)), b = anticipation_decel [m/s^2], d_react the
+    distance driven in the speed loop's lag 1/k_v + tau; speed_ratio 1.2, creep_speed 0.5 m/s,
+    b 2 m/s^2 (ASSUMPTION). settle_time [s]: extra time simulated after the plan's end, the reference then
+    holds the goal. initial_speed [m/s]:
     None starts at the plan's initial speed (the plan's start is a moving state), else this speed.
     """
 
@@ -124,21 +128,26 @@ class FollowerConfig:
     lookahead_max: float = 12.0
     position_gain: float = 0.8
     speed_gain: float = 2.0
-    max_speed_surplus: float = 3.0
+    speed_ratio: float = 1.2
+    creep_speed: float = 0.5
+    anticipation_decel: float = 2.0
     settle_time: float = 0.0
     initial_speed: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and 0.0 < self.dt <= 0.01):
             raise ValueError(f"FollowerConfig.dt must be in (0, 0.01] s (100 Hz or finer), got {self.dt}")
-        for name in ("horizon", "lookahead_min", "lookahead_max", "position_gain", "speed_gain"):
+        for name in ("horizon", "lookahead_min", "lookahead_max", "position_gain", "speed_gain",
+                     "anticipation_decel"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"FollowerConfig.{name} must be a positive number, got {value}")
-        for name in ("lookahead_gain", "max_speed_surplus", "settle_time"):
+        for name in ("lookahead_gain", "creep_speed", "settle_time"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"FollowerConfig.{name} must be >= 0, got {value}")
+        if not (math.isfinite(self.speed_ratio) and self.speed_ratio >= 1.0):
+            raise ValueError(f"FollowerConfig.speed_ratio must be >= 1, got {self.speed_ratio}")
         if self.lookahead_max < self.lookahead_min:
             raise ValueError("FollowerConfig.lookahead_max must be >= lookahead_min")
         v0 = self.initial_speed
@@ -323,6 +332,9 @@ def simulate(
     # plan time -> rear-axle arc length, to know how far the follower sees
     s_rear_plan = rear_path.s[: plan.n]
     t_knots, v_knots, a_knots = _speed_profile(plan)
+    # the planned speed by place (segment midpoints): the catch-up cap where the car is
+    s_mid = 0.5 * (s_plan[:-1] + s_plan[1:])
+    v_by_place = plan.speeds
     t0, t_end = float(plan.t[0]), float(plan.t[-1])
 
     n_steps = int(round((t_end - t0 + follower.settle_time) / dt))
@@ -346,8 +358,13 @@ def simulate(
             a_ref = float(a_knots[j]) if 0 <= j < a_knots.size else 0.0
         else:
             s_ref, v_ref, a_ref = float(s_plan[-1]), 0.0, 0.0
-        v_cmd = min(max(v_ref + follower.position_gain * (s_ref - s_c), 0.0),
-                    v_ref + follower.max_speed_surplus)
+        s_see = max(float(np.interp(t + follower.horizon, plan.t, s_plan)), s_c + v * follower.horizon)
+        # the speed loop lags by about 1/k_v + tau: brake for what lies ahead that much earlier
+        react = v * (1.0 / follower.speed_gain + tau)
+        v_here, v_ahead = _speeds_by_place(s_c, s_see, s_mid, v_by_place, float(s_plan[-1]),
+                                           follower.anticipation_decel, react)
+        v_cap = min(follower.speed_ratio * v_here, v_ahead) + follower.creep_speed
+        v_cmd = min(max(v_ref + follower.position_gain * (s_ref - s_c), 0.0), v_cap)
         force_cmd = a_ref + follower.speed_gain * (v_cmd - v) + vehicle.road_load(v)
         force_cmd = min(max(force_cmd, -brake_cap), throttle_cap)
 
@@ -393,6 +410,25 @@ def simulate(
     return _assemble(plan, t_arr, out, row, vehicle, follower)
 
 
+def _speeds_by_place(s: float, s_see: float, s_mid: np.ndarray, v_mid: np.ndarray, s_end: float,
+                     decel: float, react: float = 0.0) -> tuple[float, float]:
+    """(plan speed at place s, fastest speed at s from which every planned speed in (s, s_see] is
+    reachable braking at ``decel`` after ``react`` m of reaction, or at the plan's own harder
+    braking), m/s; the second is never below the first, so a car on schedule is never capped.
+    Both 0 past the goal."""
+    if s >= s_end:
+        return 0.0, 0.0
+    i0 = int(np.searchsorted(s_mid, s))
+    i1 = int(np.searchsorted(s_mid, min(s_see, s_end), side="right"))
+    here = float(np.interp(s, s_mid, v_mid))
+    ahead = v_mid[i0:i1]
+    if ahead.size == 0:
+        return here, here
+    reach = np.sqrt(ahead * ahead + 2.0 * decel * np.maximum(s_mid[i0:i1] - s - react, 0.0))
+    # where the plan itself brakes harder than ``decel`` its own speed here stays allowed
+    return here, max(here, float(reach.min()))
+
+
 def _assemble(plan, t_arr, out, row, vehicle, follower) -> DriveResult:
     """Centre poses, seat accelerations (rigid body, rear-axle reference) and errors from the states."""
     L = vehicle.wheelbase
@@ -418,6 +454,67 @@ def _assemble(plan, t_arr, out, row, vehicle, follower) -> DriveResult:
         plan_x=planned[:, 0], plan_y=planned[:, 1], plan_theta=planned[:, 2], following_error=err,
         plan_end_time=float(plan.t[-1]), stiffness=row, vehicle=vehicle, follower=follower,
     )
+
+
+# ---------------------------------------------------------------------------------------- re-timing
+def retime(
+    traj: Trajectory,
+    desired_speed: float,
+    accel: float = 1.5,
+    decel: float = 2.0,
+    lateral: float = 2.0,
+    start_speed: float = 0.0,
+    end_speed: float = 0.0,
+    spacing: float = 1.0,
+    smoothing: float = 3.0,
+) -> Trajectory:
+    """The path of ``traj`` with a new, drivable time profile (not any planner's output).
+
+    The (x, y) path is resampled every ``spacing`` m, smoothed with a Gaussian of ``smoothing`` m
+    (ends fixed; a grid path has corners a car cannot take), headings are the path tangent (ends:
+    the original end headings). Speed: at most ``desired_speed`` (m/s) and ``sqrt(lateral / kappa)``
+    in curves, reached with at most ``accel`` / ``decel`` (m/s^2) from ``start_speed`` to
+    ``end_speed``. These default rates are comfortable values chosen for a demonstration profile
+    (ASSUMPTION), not the paper's.
+    """
+    for name, value in (("desired_speed", desired_speed), ("accel", accel), ("decel", decel),
+                        ("lateral", lateral), ("spacing", spacing)):
+        if not (math.isfinite(value) and value > 0.0):
+            raise ValueError(f"retime: {name} must be positive, got {value}")
+    if not (start_speed >= 0.0 and end_speed >= 0.0 and smoothing >= 0.0):
+        raise ValueError("retime: start_speed, end_speed and smoothing must be >= 0")
+    if traj.length <= spacing:
+        raise ValueError(f"retime: the path ({traj.length:.2f} m) is shorter than one spacing ({spacing} m)")
+    path = traj.respaced_arclength(int(math.ceil(traj.length / spacing)) + 1)
+    x, y = _smoothed(path.x, smoothing / spacing), _smoothed(path.y, smoothing / spacing)
+    ds = np.hypot(np.diff(x), np.diff(y))
+    heading = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
+    theta = np.concatenate([[traj.theta[0]], 0.5 * (heading[:-1] + heading[1:]), [traj.theta[-1]]])
+    kappa = np.zeros(x.size)
+    kappa[1:-1] = np.abs(np.diff(heading)) / np.maximum(0.5 * (ds[:-1] + ds[1:]), 1e-9)
+    v = np.minimum(desired_speed, np.sqrt(lateral / np.maximum(kappa, 1e-9)))
+    v[0], v[-1] = min(v[0], start_speed), min(v[-1], end_speed)
+    for i in range(1, v.size):  # forward pass: acceleration limit
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2.0 * accel * ds[i - 1]))
+    for i in range(v.size - 2, -1, -1):  # backward pass: braking limit
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * decel * ds[i]))
+    dt = 2.0 * ds / np.maximum(v[:-1] + v[1:], 1e-3)
+    t = np.concatenate([[0.0], np.cumsum(dt)]) + traj.t[0]
+    return Trajectory(x, y, wrap_angle(theta), t)
+
+
+def _smoothed(values: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Gaussian smoothing of a 1-D signal with its two end values held."""
+    if sigma_samples <= 0.0 or values.size < 3:
+        return values.copy()
+    half = min(int(math.ceil(3.0 * sigma_samples)), values.size - 2)
+    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma_samples) ** 2)
+    kernel /= kernel.sum()
+    # point reflection about each end: a straight line stays straight and the end values stay put
+    head = 2.0 * values[0] - values[half:0:-1]
+    tail = 2.0 * values[-1] - values[-2:-half - 2:-1]
+    padded = np.concatenate([head, values, tail])
+    return np.convolve(padded, kernel, mode="valid")
 
 
 # ---------------------------------------------------------------------------------------- comfort
@@ -520,7 +617,8 @@ def assumptions() -> list[str]:
         f"road load {v.road_load_const} + {v.road_load_quad} v^2 m/s^2",
         f"tyre limit {v.max_lateral_accel:.2f} m/s^2 clips the steering",
         f"driver's seat {v.seat_dx} m forward, {v.seat_dy} m left of the centre",
-        f"follower horizon {f.horizon} s, catch-up surplus {f.max_speed_surplus} m/s",
+        f"follower horizon {f.horizon} s; catch-up cap {f.speed_ratio} x plan speed ahead + {f.creep_speed}"
+        f" m/s, anticipating {f.anticipation_decel} m/s^2 braking",
         "throttle multiplier scales the maximum propulsive acceleration linearly",
     ]
     return items
