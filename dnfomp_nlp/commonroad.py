@@ -352,7 +352,7 @@ def _desired_speed(problem, default: float) -> float:
 
 
 # --------------------------------------------------------------------------- public API
-def commonroad_to_dict(
+def _convert(
     path,
     planning_problem_id: int | None = None,
     obstacle_end: str = "vanish",
@@ -361,16 +361,7 @@ def commonroad_to_dict(
     circle_sides: int = 16,
     ego: Mapping[str, float] | None = None,
 ) -> dict:
-    """Convert a CommonRoad file into the Scenario JSON dict (see ``dnfomp_nlp.scenario``).
-
-    path: a CommonRoad ``.xml`` (or protobuf) file. planning_problem_id: which planning problem
-    (default: the lowest id). obstacle_end: ``"vanish"`` or ``"hold"`` (module docstring).
-    margin: m added around the drivable extent for the bounds. merge_tolerance: m, the closing
-    radius that merges neighbouring lanelets. circle_sides: sides of the polygon that replaces a
-    circular static obstacle. ego: ``EgoSpec`` fields to override (desired_speed included).
-    The dict carries one extra key, ``"obstacle_ids"`` (CommonRoad ids, in the order of
-    ``moving_obstacles``), for messages; ``Scenario.from_dict`` needs it removed.
-    """
+    """The Scenario JSON dict and the CommonRoad ids of its moving obstacles (see commonroad_to_dict)."""
     if obstacle_end not in OBSTACLE_END:
         raise ValueError(f"obstacle_end must be one of {sorted(OBSTACLE_END)}, got {obstacle_end!r}")
     if not margin >= 0.0:
@@ -444,10 +435,31 @@ def commonroad_to_dict(
         "start": start,
         "goal": goal,
         "moving_obstacles": movers,
-        "obstacle_ids": ids,
     }
     if drivable:
         d["drivable"] = [_ring(p) for p in drivable]
+    return d, ids
+
+
+def commonroad_to_dict(
+    path,
+    planning_problem_id: int | None = None,
+    obstacle_end: str = "vanish",
+    margin: float = 5.0,
+    merge_tolerance: float = 0.05,
+    circle_sides: int = 16,
+    ego: Mapping[str, float] | None = None,
+) -> dict:
+    """Convert a CommonRoad file into the Scenario JSON dict (see ``dnfomp_nlp.scenario``), unvalidated.
+
+    path: a CommonRoad ``.xml`` (or protobuf) file. planning_problem_id: which planning problem
+    (default: the lowest id). obstacle_end: ``"vanish"`` or ``"hold"`` (module docstring).
+    margin: m added around the drivable extent for the bounds. merge_tolerance: m, the closing
+    radius that merges neighbouring lanelets. circle_sides: sides of the polygon that replaces a
+    circular static obstacle. ego: ``EgoSpec`` fields to override (desired_speed included).
+    Moving obstacles are in increasing CommonRoad obstacle id.
+    """
+    d, _ = _convert(path, planning_problem_id, obstacle_end, margin, merge_tolerance, circle_sides, ego)
     return d
 
 
@@ -456,16 +468,17 @@ def load_commonroad(
     planning_problem_id: int | None = None,
     obstacle_end: str = "vanish",
     margin: float = 5.0,
-    **options,
+    merge_tolerance: float = 0.05,
+    circle_sides: int = 16,
+    ego: Mapping[str, float] | None = None,
 ) -> Scenario:
-    """A validated ``Scenario`` from a CommonRoad file (arguments as ``commonroad_to_dict``).
+    """A validated ``Scenario`` from a CommonRoad file (arguments and options as ``commonroad_to_dict``).
 
     A start in collision (for example a recorded vehicle overlapping the ego at t = 0) is a problem
     of the data; the ValueError says so and names the CommonRoad obstacle ids in the order of
     ``Scenario.moving_obstacles``.
     """
-    d = commonroad_to_dict(path, planning_problem_id, obstacle_end, margin, **options)
-    ids = d.pop("obstacle_ids")
+    d, ids = _convert(path, planning_problem_id, obstacle_end, margin, merge_tolerance, circle_sides, ego)
     try:
         return Scenario.from_dict(d)
     except ValueError as err:

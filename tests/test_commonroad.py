@@ -150,7 +150,7 @@ def test_drivable_area_is_the_road(road):
     # the two lanelets merge into one polygon, the road, without a sliver between the lanes
     assert len(d["drivable"]) == 1
     assert driv.symmetric_difference(road_area).area < 1e-6
-    sc = Scenario.from_dict({k: v for k, v in d.items() if k != "obstacle_ids"})
+    sc = Scenario.from_dict(d)
     # poses centred on the lane border (straddling both lanelets) are free; off the road they collide
     free = np.array([[30.0, 0.5 * LANE, 0.0, 5.0], [90.0, 0.5 * LANE, 0.0, 5.0]])
     off = np.array([[30.0, -1.5, 0.0, 5.0], [30.0, 1.5 * LANE - 0.5, 0.0, 5.0], [102.0, 0.0, 0.0, 5.0]])
@@ -254,7 +254,6 @@ def test_bad_options_are_errors(road):
 def test_start_on_a_recorded_car_is_reported_as_a_data_problem(tmp_path):
     # the recorded car is 3 m ahead of the ego's centre in the ego's lane at t = 0: the rectangles overlap
     path = write_road(tmp_path, obs_x0=13.0, obs_y=0.0)
-    assert commonroad_to_dict(path)["obstacle_ids"] == [42]
     with pytest.raises(ValueError, match=r"moving:0.*problem of the CommonRoad data.*ids = \[42\]"):
         load_commonroad(path)
 
