@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from typing import Any
 
 from dnfomp_nlp import planners_adam, planners_nlp  # noqa: F401  (register the methods)
@@ -57,11 +58,11 @@ class PlanResult:
     iterations: int
     objective: float
     rounds: int
-    trace: list[dict[str, float]] = field(default_factory=list)
-    config: dict[str, Any] = field(default_factory=dict)
+    trace: list[dict[str, float]] = dc_field(default_factory=list)
+    config: dict[str, Any] = dc_field(default_factory=dict)
     message: str = ""
     field: Any = None
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = dc_field(default_factory=dict)
 
     @property
     def collision_free(self) -> bool:

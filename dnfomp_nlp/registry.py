@@ -7,7 +7,8 @@ A method module (``planners_nlp``, ``planners_adam``) decorates its run function
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from typing import Any
 
 from formulations.status import Status
@@ -28,11 +29,11 @@ class MethodOutput:
     iterations: int
     objective: float
     timings: dict[str, float]
-    trace: list[dict[str, float]] = field(default_factory=list)
+    trace: list[dict[str, float]] = dc_field(default_factory=list)
     rounds: int = 1
     field: Any = None
     message: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = dc_field(default_factory=dict)
 
 
 RunFn = Callable[[Any, Any, int, Any], MethodOutput]
