@@ -212,3 +212,50 @@ def test_drive_plan_checks_the_driven_path():
     _, hit = sim.drive_plan(_corridor_scenario((50.0, 0.5)), plan)
     assert hit["collision_free"] is False
     assert hit["first_collision"]["what"].startswith("moving")
+
+
+def test_acceleration_figure_is_written(tmp_path):
+    from compare.drive import plot_acceleration_distribution, plot_stiffness
+
+    drives = {"circle": simulate(circle(30.0, 10.0)), "stop and go": simulate(stop_and_go())}
+    png = plot_acceleration_distribution(drives, tmp_path / "acc.png")
+    assert png.stat().st_size > 10_000
+    rows = {s: drive_metrics(simulate(speed_up(), stiffness=s)) for s in (1.0, 0.5)}
+    assert plot_stiffness(rows, tmp_path / "stiff.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("argv", [["--plan", "/nonexistent/results.json"], ["--bogus"],
+                                  ["--scenario", "no-such-scenario"], ["--seed", "1"]])
+def test_stiffness_cli_bad_input_is_one_line_and_exit_2(argv, capsys):
+    from compare.stiffness import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err and "Traceback" not in err
+
+
+def test_stiffness_cli_drives_a_results_file(tmp_path, capsys):
+    import json
+
+    from compare.stiffness import main
+
+    pytest.importorskip("dnfomp_nlp.scenarios")
+    from dnfomp_nlp.scenarios import SCENARIOS
+
+    scenario = SCENARIOS["crossing"]()
+    start = scenario.start
+    end = (start.x + 60.0 * math.cos(start.theta), start.y + 60.0 * math.sin(start.theta))
+    line = sim.Trajectory([start.x, end[0]], [start.y, end[1]], [start.theta] * 2, [0.0, 1.0])
+    plan = sim.retime(line, 8.0)  # from rest to rest: the profile has accelerations
+    results = {"scenario": scenario.to_dict(), "runs": [
+        {"method": "hand", "seed": 0, "status": "ok", "collision_free": True, "metrics": {}, "timings": {},
+         "trajectory": plan.to_dict()}]}
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(results))
+    assert main(["--plan", str(path), "--out", str(tmp_path / "out")]) == 0
+    record = json.loads((tmp_path / "out" / "stiffness.json").read_text())
+    assert [r["stiffness"] for r in record["rows"]] == [1.0, 0.7, 0.5, 0.2, 0.1]
+    errors = [r["max_following_error"] for r in record["rows"]]
+    assert errors == sorted(errors)
+    assert (tmp_path / "out" / "stiffness.png").exists()
+    assert "hand seed 0" in capsys.readouterr().out
