@@ -8,12 +8,16 @@ from field.activations import ACTIVATIONS
 from field.export import FieldParityError, check_field_parity, to_casadi
 from field.model import CollisionField, load_field, save_field
 from field.threads import DEFAULT_TORCH_THREADS, set_torch_threads
+from field.training import FieldTrainer, TrainConfig, TrainReport
 
 __all__ = [
     "ACTIVATIONS",
     "DEFAULT_TORCH_THREADS",
     "CollisionField",
     "FieldParityError",
+    "FieldTrainer",
+    "TrainConfig",
+    "TrainReport",
     "check_field_parity",
     "load_field",
     "save_field",

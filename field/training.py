@@ -45,7 +45,8 @@ class TrainConfig:
         fine_sigma_xy, fine_sigma_t: noise on points resampled from the replay buffer (NFOMP 0.02 m).
         n_uniform: uniform points over the map and time range per batch (NFOMP 10).
         n_replay: points drawn from the replay buffer per batch.
-        replay_capacity: newest colliding points kept in the buffer.
+        replay_capacity: newest colliding points kept in the buffer (sigmoid(F) in the resampling
+            weight is the value when the point entered the buffer; the age decay discounts it).
         replay_decay: the 0.03 of NFOMP's weight ``sigmoid(F) * exp(-0.03 * age)`` (age in steps).
         pos_weight: weight of colliding samples in the BCE loss (> 1 trades false alarms for fewer
             missed collisions, the costly error).
@@ -153,13 +154,19 @@ class FieldTrainer:
         self.label_fn = label_fn
         self.config = config if config is not None else TrainConfig()
         self.rng = np.random.default_rng(seed)
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=self.config.lr, betas=self.config.betas)
+        # foreach: one vectorised update over all parameter tensors instead of a Python loop per tensor
+        self.optimizer = torch.optim.Adam(
+            model.parameters(), lr=self.config.lr, betas=self.config.betas, foreach=True
+        )
         self.loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(self.config.pos_weight))
         self.bounds = tuple(model.config["bounds"])
         self.t_range = tuple(model.config["t_range"])
         self.steps = 0
+        # colliding points seen in past batches, their age in steps and sigmoid(F) at the step they
+        # were seen (re-evaluating the whole buffer every step would double the step's cost)
         self._replay = np.zeros((0, 4))
         self._replay_age = np.zeros(0)
+        self._replay_prob = np.zeros(0)
         self._memory: list[np.ndarray] = []
 
     # -- sampling ---------------------------------------------------------------------------
@@ -177,9 +184,8 @@ class FieldTrainer:
         c = self.config
         if self._replay.shape[0] == 0 or c.n_replay == 0:
             return np.zeros((0, 4))
-        with torch.no_grad():
-            prob = torch.sigmoid(self.model(torch.from_numpy(self._replay))).double().numpy()
-        idx = resample_indices(replay_weights(prob, self._replay_age, c.replay_decay), c.n_replay, self.rng)
+        weights = replay_weights(self._replay_prob, self._replay_age, c.replay_decay)
+        idx = resample_indices(weights, c.n_replay, self.rng)
         return add_noise(self._replay[idx], self.rng, c.fine_sigma_xy, c.sigma_theta, c.fine_sigma_t)
 
     def sample(self, traj_poses, use_memory: bool = False) -> np.ndarray:
@@ -210,14 +216,15 @@ class FieldTrainer:
         loss.backward()
         self.optimizer.step()
         self.steps += 1
-        self._update_replay(batch[labels])
+        prob = torch.sigmoid(logits.detach()).double().numpy()
+        self._update_replay(batch[labels], prob[labels])
         return float(loss.detach())
 
-    def _update_replay(self, colliding: np.ndarray) -> None:
-        self._replay_age = self._replay_age + 1
-        self._replay = np.concatenate([self._replay, colliding])[-self.config.replay_capacity :]
-        ages = np.concatenate([self._replay_age, np.zeros(colliding.shape[0])])
-        self._replay_age = ages[-self.config.replay_capacity :]
+    def _update_replay(self, colliding: np.ndarray, prob: np.ndarray) -> None:
+        cap = self.config.replay_capacity
+        self._replay = np.concatenate([self._replay, colliding])[-cap:]
+        self._replay_age = np.concatenate([self._replay_age + 1, np.zeros(colliding.shape[0])])[-cap:]
+        self._replay_prob = np.concatenate([self._replay_prob, prob])[-cap:]
 
     def online_step(self, traj_poses) -> float:
         """One Adam step on a fresh batch around the current trajectory; returns the BCE loss."""
