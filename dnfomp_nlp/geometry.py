@@ -31,8 +31,9 @@ _GRID_MIN_POSES = 256
 #: at most this many nodes per grid axis (keeps the one-off build cost bounded on large maps)
 _GRID_MAX_NODES_PER_AXIS = 700
 _GRID_SPACING = 0.5  # m
-#: drivable polygons are grown by this much before the union, so that lanelets which share an
-#: edge up to rounding leave no sliver of "non-drivable" between them
+#: the drivable union is closed morphologically (grown, then shrunk back, mitred corners) by this
+#: much, so that lanelets which share an edge up to rounding leave no sliver of "non-drivable"
+#: between them, while the outer edges stay where they are
 _DRIVABLE_WELD = 1e-3  # m
 
 
@@ -162,7 +163,9 @@ class _StaticGeometry:
             self.regions.append(_Region("static", shapely.union_all(polys)))
         if scenario.drivable is not None:
             polys = shapely.make_valid(np.array([shapely.Polygon(q) for q in scenario.drivable]))
-            driv = shapely.union_all(shapely.buffer(polys, _DRIVABLE_WELD))
+            driv = shapely.union_all(polys)
+            driv = shapely.buffer(shapely.buffer(driv, _DRIVABLE_WELD, join_style="mitre"), -_DRIVABLE_WELD,
+                                  join_style="mitre")
             outside = shapely.difference(shapely.box(*self.bounds), driv)
             if not outside.is_empty:
                 self.regions.append(_Region("drivable", outside))
