@@ -1,0 +1,302 @@
+"""Run records: what one (method, seed) run leaves behind, and the files they are written to.
+
+Every run is one record whatever happened (OMPL Benchmark style): a run that raised is a record with
+status ``"error"`` and its message, never a missing row. Analysis (tables, figures) reads records only.
+
+Files written by :func:`write_all` into an output folder:
+
+- ``results.json``: ``{"scenario": <Scenario.to_dict() or None>, "scenarios": {name: dict},
+  "runs": [record, ...]}``; ``scenario`` is set when every run used the same scenario (not for
+  ``random``, where each seed has its own map, listed in ``scenarios``).
+- ``runs.csv``: one flat row per run (:func:`flat_row`), NaN where a value is missing.
+- ``trace.csv``: per-iteration progress (:func:`trace_rows`).
+- ``experiment.json``: versions, git revision, host, seeds, configs, command line, date.
+
+In JSON, non-finite numbers (NaN, inf) are written as ``null`` so that strict parsers read the file.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ERROR_STATUS = "error"
+
+METRIC_KEYS = (
+    "length", "cusps", "max_curvature", "normalized_curvature", "aol", "duration", "mean_speed",
+    "max_speed_error",
+)
+RESIDUAL_KEYS = ("nonholonomic", "velocity", "speed_excess", "curvature", "backward", "min_dt")
+TIMING_KEYS = ("astar", "field_training", "build", "solve", "verification", "total")
+SCALAR_KEYS = (
+    "scenario", "method", "seed", "status", "converged", "collision_free", "min_clearance_static",
+    "min_clearance_moving", "iterations", "objective", "cost", "rounds",
+)
+TRACE_KEYS = ("scenario", "method", "seed", "iter", "wall_s", "objective", "violation")
+NESTED = ("metrics", "residuals", "timings", "drive")
+PACKAGES = ("numpy", "torch", "casadi", "osqp", "scipy", "shapely", "matplotlib", "tqdm", "ompl")
+
+
+# ----------------------------------------------------------------------------- records
+def run_record(result: Any, scenario_name: str | None = None, cost: float | None = None) -> dict[str, Any]:
+    """The JSON record of one ``dnfomp_nlp.plan.PlanResult``.
+
+    Keys: scenario, method, seed, status, converged, collision_free, first_collision,
+    min_clearance_static, min_clearance_moving (m), metrics, residuals, timings (s), iterations,
+    objective (the method's own), cost (``formulations.problem.trajectory_cost`` of the final
+    trajectory, the same for every method; None when not given), rounds, message, trajectory
+    ({"x", "y", "theta", "t"} lists, m / rad / s).
+    """
+    report = result.collision
+    return {
+        "scenario": scenario_name or result.scenario,
+        "method": result.method,
+        "seed": int(result.seed),
+        "status": str(result.status),
+        "converged": bool(result.converged),
+        "collision_free": bool(report.collision_free),
+        "first_collision": report.first_collision,
+        "min_clearance_static": float(report.min_clearance_static),
+        "min_clearance_moving": float(report.min_clearance_moving),
+        "metrics": {k: float(v) for k, v in result.metrics.items()},
+        "residuals": {k: float(v) for k, v in result.residuals.items()},
+        "timings": {k: float(v) for k, v in result.timings.items()},
+        "iterations": int(result.iterations),
+        "objective": float(result.objective),
+        "cost": None if cost is None else float(cost),
+        "rounds": int(result.rounds),
+        "message": str(result.message),
+        "trajectory": result.trajectory.to_dict(),
+    }
+
+
+def failed_record(scenario_name: str, method: str, seed: int, error: BaseException | str) -> dict[str, Any]:
+    """The record of a run that raised: status ``"error"``, the message, no numbers, no trajectory."""
+    message = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
+    return {
+        "scenario": scenario_name,
+        "method": method,
+        "seed": int(seed),
+        "status": ERROR_STATUS,
+        "converged": False,
+        "collision_free": None,
+        "first_collision": None,
+        "min_clearance_static": None,
+        "min_clearance_moving": None,
+        "metrics": {},
+        "residuals": {},
+        "timings": {},
+        "iterations": None,
+        "objective": None,
+        "cost": None,
+        "rounds": None,
+        "message": message,
+        "trajectory": None,
+    }
+
+
+def _number(value: Any) -> float:
+    """A CSV cell: numbers and booleans as float, None as NaN."""
+    return math.nan if value is None else float(value)
+
+
+def flat_row(record: dict[str, Any]) -> dict[str, Any]:
+    """One flat CSV row of a record.
+
+    Scalars keep their names; nested dicts become ``metrics.<key>``, ``residuals.<key>``,
+    ``timings.<key>`` (and ``drive.<key>`` when a drive was simulated). Every standard column is
+    present; a value a run did not produce (a failed run) is NaN. collision_free and converged
+    are 1.0 / 0.0 (NaN when unknown).
+    """
+    row: dict[str, Any] = {
+        "scenario": record["scenario"],
+        "method": record["method"],
+        "seed": int(record["seed"]),
+        "status": record["status"],
+    }
+    for key in SCALAR_KEYS[4:]:
+        row[key] = _number(record.get(key))
+    for group, keys in (("metrics", METRIC_KEYS), ("residuals", RESIDUAL_KEYS), ("timings", TIMING_KEYS)):
+        values = record.get(group) or {}
+        for key in keys:
+            row[f"{group}.{key}"] = _number(values.get(key))
+        for key in sorted(set(values) - set(keys)):
+            row[f"{group}.{key}"] = _number(values[key])
+    for key, value in sorted((record.get("drive") or {}).items()):
+        if isinstance(value, (int, float, bool)) or value is None:
+            row[f"drive.{key}"] = _number(value)
+    row["message"] = record.get("message", "")
+    return row
+
+
+def trace_rows(record: dict[str, Any], trace: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per-iteration rows (scenario, method, seed, iter, wall_s s, objective, violation, extras) of a run."""
+    rows = []
+    for entry in trace:
+        row = {"scenario": record["scenario"], "method": record["method"], "seed": int(record["seed"])}
+        for key, value in entry.items():
+            if isinstance(value, (int, float, np.floating, np.integer, bool)):
+                row[key] = float(value)
+        rows.append(row)
+    return rows
+
+
+def columns(rows: Sequence[dict[str, Any]], leading: Sequence[str]) -> list[str]:
+    """The union of the rows' keys: ``leading`` first, the rest in first-seen order, message last."""
+    seen = list(leading)
+    for row in rows:
+        for key in row:
+            if key not in seen:
+                seen.append(key)
+    if "message" in seen:
+        seen.remove("message")
+        seen.append("message")
+    return seen
+
+
+def run_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """runs.csv columns: the standard ones (always) then any extra keys found in ``rows``."""
+    standard = list(SCALAR_KEYS)
+    for group, keys in (("metrics", METRIC_KEYS), ("residuals", RESIDUAL_KEYS), ("timings", TIMING_KEYS)):
+        standard += [f"{group}.{k}" for k in keys]
+    return columns(rows, standard)
+
+
+def write_csv(path: Path, rows: Sequence[dict[str, Any]], header: Sequence[str]) -> Path:
+    """Write ``rows`` under ``header``; a missing key is written as NaN."""
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(header), restval="nan")
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    """The rows of a CSV file written by :func:`write_csv` (values as strings)."""
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ----------------------------------------------------------------------------- JSON
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays turned into Python and non-finite floats into None."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer, int)):
+        return int(value)
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
+
+
+def write_json(path: Path, data: Any) -> Path:
+    path.write_text(json.dumps(jsonable(data), indent=1, allow_nan=False))
+    return path
+
+
+def results_document(scenarios: dict[str, dict], records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The results.json document; ``scenarios`` maps scenario name -> ``Scenario.to_dict()``."""
+    single = next(iter(scenarios.values())) if len(scenarios) == 1 else None
+    return {"scenario": single, "scenarios": scenarios, "runs": list(records)}
+
+
+def load_results(path: Path) -> dict[str, Any]:
+    """Read a results.json (a file or the folder holding it)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json"
+    return json.loads(path.read_text())
+
+
+# ----------------------------------------------------------------------------- experiment
+def package_versions(names: Iterable[str] = PACKAGES) -> dict[str, str | None]:
+    """Installed distribution versions (None when not installed)."""
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_revision(repo: Path | None = None) -> dict[str, Any]:
+    """The commit and whether the tree has uncommitted changes; None values outside a git checkout."""
+    repo = repo or Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": rev, "dirty": bool(dirty)}
+
+
+def experiment_record(
+    *,
+    seeds: Sequence[int],
+    configs: dict[str, dict[str, Any]],
+    settings: dict[str, Any],
+    argv: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """What it takes to reproduce a run: versions, git revision, host, seeds, configs, settings, command."""
+    import torch
+
+    return {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "command": " ".join([Path(sys.executable).name, "-m", "compare.run", *(argv if argv is not None
+                                                                              else sys.argv[1:])]),
+        "git": git_revision(),
+        "versions": package_versions(),
+        "python": sys.version.split()[0],
+        "host": {
+            "node": platform.node(),
+            "platform": platform.platform(),
+            "machine": platform.machine(),
+            "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+        },
+        "seeds": [int(s) for s in seeds],
+        "settings": settings,
+        "configs": configs,
+    }
+
+
+def write_all(
+    out_dir: Path,
+    scenarios: dict[str, dict],
+    records: Sequence[dict[str, Any]],
+    traces: Sequence[dict[str, Any]],
+    experiment: dict[str, Any],
+) -> dict[str, Path]:
+    """Write results.json, runs.csv, trace.csv and experiment.json into ``out_dir`` (created)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = [flat_row(r) for r in records]
+    return {
+        "results": write_json(out_dir / "results.json", results_document(scenarios, records)),
+        "runs": write_csv(out_dir / "runs.csv", rows, run_columns(rows)),
+        "trace": write_csv(out_dir / "trace.csv", traces, columns(traces, TRACE_KEYS)),
+        "experiment": write_json(out_dir / "experiment.json", experiment),
+    }
