@@ -163,6 +163,28 @@ def _as_poses(poses) -> np.ndarray:
     return p
 
 
+@dataclass(frozen=True)
+class Forward:
+    """Logits and activation derivatives of one batch (the reverse pass starts from these)."""
+
+    value: np.ndarray  # (K,)
+    d1s: tuple[np.ndarray, ...]  # s'(a_l), each (K, n_l)
+    d2s: tuple[np.ndarray, ...]  # s''(a_l)
+
+
+def forward(ff: FrozenField, poses) -> Forward:
+    """Forward pass keeping s'(a_l) and s''(a_l) for the derivative passes."""
+    h, _, _ = _encode(ff, _as_poses(poses), with_jac=False)
+    d1s, d2s = [], []
+    for wt, b in zip(ff.weights_t, ff.biases, strict=True):
+        a = _mm(h, wt)
+        a += b
+        h, d1, d2 = ff.act.derivs(a, 2)
+        d1s.append(d1)
+        d2s.append(d2)
+    return Forward(h @ ff.w_out + ff.b_out, tuple(d1s), tuple(d2s))
+
+
 def field_value(ff: FrozenField, poses) -> np.ndarray:
     """``(K,)`` logits at ``(K, 4)`` poses; the activations' derivatives are not computed."""
     h, _, _ = _encode(ff, _as_poses(poses), with_jac=False)
@@ -173,27 +195,20 @@ def field_value(ff: FrozenField, poses) -> np.ndarray:
     return h @ ff.w_out + ff.b_out
 
 
-def first_order(ff: FrozenField, poses) -> FirstOrder:
-    """Forward pass with activation derivatives, then the batched reverse pass."""
+def first_order(ff: FrozenField, poses, fwd: Forward | None = None) -> FirstOrder:
+    """Batched reverse pass (after :func:`forward`, reused when given for the same poses)."""
     p = _as_poses(poses)
-    z, tz, pieces = _encode(ff, p, with_jac=True)
-    d1s, d2s = [], []
-    h = z
-    for wt, b in zip(ff.weights_t, ff.biases, strict=True):
-        a = _mm(h, wt)
-        a += b
-        h, d1, d2 = ff.act.derivs(a, 2)
-        d1s.append(d1)
-        d2s.append(d2)
-    value = h @ ff.w_out + ff.b_out
+    if fwd is None:
+        fwd = forward(ff, p)
+    _, tz, pieces = _encode(ff, p, with_jac=True)
     dh = np.broadcast_to(ff.w_out, (p.shape[0], ff.w_out.shape[0]))
     dhs = []
-    for w, d1 in zip(reversed(ff.weights), reversed(d1s), strict=True):
+    for w, d1 in zip(reversed(ff.weights), reversed(fwd.d1s), strict=True):
         dhs.append(dh)
         dh = _mm(d1 * dh, w)
     dhs.reverse()  # dhs[l]: adjoint of the output of layer l
     grad = np.einsum("kaj,kj->ka", tz, dh)
-    return FirstOrder(value, grad, tz, pieces, dh, tuple(d1s), tuple(d2s), tuple(dhs))
+    return FirstOrder(fwd.value, grad, tz, pieces, dh, fwd.d1s, fwd.d2s, tuple(dhs))
 
 
 def second_order(ff: FrozenField, fo: FirstOrder) -> np.ndarray:
@@ -221,26 +236,35 @@ def evaluate(ff: FrozenField, poses, order: int = 0):
 
 
 class CachedEvaluator:
-    """A frozen field with a one-batch memory of its first-order pass.
+    """A frozen field with a one-batch memory of its forward and first-order passes.
 
-    CasADi asks for the Jacobian (sometimes twice) and then the Hessian at the same poses; keeping
-    the last batch's first-order pass lets the Hessian reuse the forward and reverse work. The memory
-    is keyed on the exact bytes of the poses, so a different batch always recomputes.
+    IPOPT evaluates the objective at a trial point, then (once accepted) its gradient and the
+    Lagrangian Hessian at the same point; CasADi turns these into value, Jacobian (sometimes twice)
+    and Hessian calls of the export. Keeping the last batch's passes lets each call reuse the work
+    of the previous one. The memory is keyed on the exact bytes of the poses, so a different batch
+    always recomputes. The value call keeps the activation derivatives for this reason (about a
+    third more work than a bare forward pass).
     """
 
     def __init__(self, ff: FrozenField):
         self.ff = ff
         self._key: bytes | None = None
+        self._fwd: Forward | None = None
         self._fo: FirstOrder | None = None
 
-    def value(self, poses: np.ndarray) -> np.ndarray:
-        return field_value(self.ff, poses)
-
-    def first(self, poses: np.ndarray) -> FirstOrder:
+    def _forward(self, poses: np.ndarray) -> Forward:
         key = np.ascontiguousarray(poses, dtype=np.float64).tobytes()
         if key != self._key:
-            self._fo = first_order(self.ff, poses)
-            self._key = key
+            self._fwd, self._fo, self._key = forward(self.ff, poses), None, key
+        return self._fwd
+
+    def value(self, poses: np.ndarray) -> np.ndarray:
+        return self._forward(poses).value
+
+    def first(self, poses: np.ndarray) -> FirstOrder:
+        fwd = self._forward(poses)
+        if self._fo is None:
+            self._fo = first_order(self.ff, poses, fwd)
         return self._fo
 
     def grad(self, poses: np.ndarray) -> np.ndarray:

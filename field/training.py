@@ -118,6 +118,7 @@ class TrainReport:
     seconds: float
     reached: bool
     final_loss: float
+    cpu_seconds: float = math.nan  # this process's CPU time (wall ``seconds`` grows under contention)
     accuracy_previous: float = math.nan
     history: tuple[tuple[int, float, float], ...] = ()  # (step, accuracy, fnr)
 
@@ -273,7 +274,7 @@ class FieldTrainer:
             group["lr"] = lr
 
     def _train(self, traj, steps_max, eval_every, target, max_fnr, previous) -> TrainReport:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         self._set_lr(self.config.batch_lr)
         poses = self.heldout(traj, self.config.n_heldout, seed=int(self.rng.integers(2**31)))
         labels = self._labels(poses)
@@ -298,6 +299,7 @@ class FieldTrainer:
             fpr=m["fpr"],
             steps=steps,
             seconds=time.perf_counter() - start,
+            cpu_seconds=time.process_time() - cpu_start,
             reached=reached if target is not None else True,
             final_loss=loss,
             accuracy_previous=prev_acc,
