@@ -87,9 +87,15 @@ def _hess_sparsity(k: int) -> ca.Sparsity:
     return ca.Sparsity.triplet(k * 4 * k, 4 * k, rows.tolist(), cols.tolist())
 
 
-def _poses_from(arg: ca.DM) -> np.ndarray:
-    """The (4, k) DM of poses as a (k, 4) float64 array."""
-    return np.asarray(arg.full(), dtype=np.float64).T
+def _poses_from(buf) -> np.ndarray:
+    """The (4, k) pose input's column-major nonzero buffer as a (k, 4) float64 array."""
+    return np.frombuffer(buf, dtype=np.float64).reshape(-1, 4)
+
+
+def _write(buf, values: np.ndarray) -> None:
+    """Copy ``values`` (in nonzero order) into an output buffer; CasADi passes None if unused."""
+    if buf is not None:
+        np.frombuffer(buf, dtype=np.float64)[:] = values.reshape(-1)
 
 
 class _Base(ca.Callback):
@@ -114,6 +120,11 @@ class _Base(ca.Callback):
     def get_sparsity_out(self, i):
         return self._out_sp[i]
 
+    # eval_buffer hands over CasADi's raw nonzero buffers: building DM objects instead cost about
+    # 0.8 ms per Hessian of 100 poses, as much as the numerics
+    def has_eval_buffer(self):
+        return True
+
 
 class _FieldHess(_Base):
     """(P, logits, J) -> (dJ/dP in CasADi's (k*4k) x 4k layout, dJ/dlogits = 0)."""
@@ -124,11 +135,11 @@ class _FieldHess(_Base):
         out_sp = [_hess_sparsity(k), ca.Sparsity(k * 4 * k, k)]
         super().__init__(name, ev, k, in_sp, out_sp, opts)
 
-    def eval(self, arg):
+    def eval_buffer(self, arg, res):
         hess = self.ev.hess(_poses_from(arg[0]))
         # nonzeros go column by column (column 4i+b, rows ordered by a): hess[i, a, b] at (i, b, a)
-        nz = hess.transpose(0, 2, 1).reshape(-1)
-        return [ca.DM(self._out_sp[0], nz), ca.DM(self._out_sp[1])]
+        _write(res[0], hess.transpose(0, 2, 1))
+        return 0
 
 
 class _FieldJac(_Base):
@@ -138,10 +149,10 @@ class _FieldJac(_Base):
         dense = ca.Sparsity.dense
         super().__init__(name, ev, k, [dense(4, k), dense(1, k)], [_jac_sparsity(k)], opts)
 
-    def eval(self, arg):
-        grad = self.ev.grad(_poses_from(arg[0]))
+    def eval_buffer(self, arg, res):
         # nonzero of column 4i+a is grad[i, a]: row-major flattening of (k, 4)
-        return [ca.DM(self._out_sp[0], grad.reshape(-1))]
+        _write(res[0], self.ev.grad(_poses_from(arg[0])))
+        return 0
 
     def has_jacobian(self):
         return True
@@ -171,9 +182,9 @@ class _FieldValue(_Base):
     def get_name_out(self, i):
         return "logits"
 
-    def eval(self, arg):
-        value = self.ev.value(_poses_from(arg[0]))
-        return [ca.DM(value[None, :])]
+    def eval_buffer(self, arg, res):
+        _write(res[0], self.ev.value(_poses_from(arg[0])))
+        return 0
 
     def has_jacobian(self):
         return True

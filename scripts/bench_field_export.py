@@ -1,5 +1,6 @@
 """Time the CasADi exports of the collision field: value, Jacobian and Hessian of
-``sum_i softplus(F(p_i))`` over k poses, single-threaded; median and minimum over repeats (ms).
+``sum_i softplus(F(p_i))`` over k poses, single-threaded: median and minimum wall time and mean
+CPU time over repeats (ms).
 
     python scripts/bench_field_export.py [--k 100] [--repeats 30] [--activations relu,softplus]
 
@@ -29,35 +30,38 @@ def _softplus(x):
     return ca.fmax(x, 0) + ca.log1p(ca.exp(-ca.fabs(x)))
 
 
-def _stats_ms(times: list[float]) -> tuple[float, float]:
-    """(median, min) in ms: the median under whatever else runs on the machine, the minimum as
-    the estimate of an uncontended core."""
-    return 1e3 * float(np.median(times)), 1e3 * float(np.min(times))
+def _stats_ms(walls: list[float], cpus: list[float]) -> tuple[float, float, float]:
+    """(median wall, min wall, mean CPU) in ms. On a shared machine the wall median includes time
+    spent waiting for the core; the minimum and this process's CPU time estimate a free core."""
+    return 1e3 * float(np.median(walls)), 1e3 * float(np.min(walls)), 1e3 * float(np.mean(cpus))
 
 
-def _time_ms(fn, inputs, repeats: int) -> tuple[float, float]:
+def _timed(fn, arg, walls: list[float], cpus: list[float]) -> None:
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn(arg)
+    cpus.append(time.process_time() - cpu)
+    walls.append(time.perf_counter() - wall)
+
+
+def _time_ms(fn, inputs, repeats: int) -> tuple[float, float, float]:
     fn(inputs[0])
-    times = []
-    for i in range(repeats):
-        start = time.perf_counter()
-        fn(inputs[i % len(inputs)])
-        times.append(time.perf_counter() - start)
-    return _stats_ms(times)
+    walls, cpus = [], []
+    for i in range(1, repeats + 1):  # start at 1: inputs[0] was just evaluated
+        _timed(fn, inputs[i % len(inputs)], walls, cpus)
+    return _stats_ms(walls, cpus)
 
 
-def _after_gradient_ms(grad, hess, inputs, repeats: int) -> tuple[float, float]:
-    times = []
+def _after_gradient_ms(grad, hess, inputs, repeats: int) -> tuple[float, float, float]:
+    walls, cpus = [], []
     for i in range(repeats):
         p = inputs[i % len(inputs)]
         grad(p)
-        start = time.perf_counter()
-        hess(p)
-        times.append(time.perf_counter() - start)
-    return _stats_ms(times)
+        _timed(hess, p, walls, cpus)
+    return _stats_ms(walls, cpus)
 
 
-def bench(model, k: int, form: str, repeats: int, seed: int = 0) -> dict[str, tuple[float, float]]:
-    """(median, min) ms of value, gradient, Hessian and Hessian-after-gradient for one export."""
+def bench(model, k: int, form: str, repeats: int, seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """(median wall, min wall, mean CPU) ms of value, gradient, Hessian, Hessian after gradient."""
     fun = field.to_casadi(model, k, form)
     pmat = ca.MX.sym("P", 4, k)
     total = ca.sum2(_softplus(fun(pmat)))
@@ -86,7 +90,8 @@ def main() -> None:
     args = parser.parse_args()
     field.set_torch_threads(1)
     print(
-        f"k = {args.k} poses, 3 x 128, fourier = {args.fourier}, ms per call: median (min) of {args.repeats}"
+        f"k = {args.k} poses, 3 x 128, fourier = {args.fourier}; "
+        f"ms per call: median wall / min wall / mean CPU of {args.repeats}"
     )
     print("| form | activation | value | Jacobian | Hessian | Hessian after gradient |")
     print("|---|---|---|---|---|---|")
@@ -94,7 +99,7 @@ def main() -> None:
         model = field.CollisionField(activation=act, fourier_features=args.fourier, t_range=(0.0, 20.0))
         for form in args.forms.split(","):
             r = bench(model, args.k, form, args.repeats)
-            cells = " | ".join(f"{med:.2f} ({low:.2f})" for med, low in r.values())
+            cells = " | ".join(f"{med:.2f} / {low:.2f} / {cpu:.2f}" for med, low, cpu in r.values())
             print(f"| {form} | {act} | {cells} |", flush=True)
 
 
