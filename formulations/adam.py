@@ -322,7 +322,8 @@ def solve(
         state.lam_nh, state.lam_vel = lam_nh, lam_vel
 
         done = it + 1
-        if done % config.reparam_every == 0:
+        # the last iterate is reparametrised too, so that whatever is returned has increasing times
+        if done % config.reparam_every == 0 or done == config.iterations:
             _reparametrise(state, reparam, problem, config)
         tick = clock.add("solve", tick)
 

@@ -11,7 +11,17 @@ import pytest
 import torch
 
 from dnfomp_nlp.geometry import check_trajectory, label_function
-from dnfomp_nlp.scenario import EgoSpec, Scenario, StartGoalPose
+from dnfomp_nlp.plan import make_config
+from dnfomp_nlp.planners_adam import (
+    AdamPlannerConfig,
+    NfompConfig,
+    ReplanConfig,
+    frozen_at,
+    run_adam,
+    run_nfomp,
+)
+from dnfomp_nlp.registry import METHODS
+from dnfomp_nlp.scenario import EgoSpec, Scenario, StartGoalPose, load_scenario
 from field import CollisionField
 from field.training import FieldTrainer
 from formulations.adam import AdamConfig, cyclic_lr, solve, update_multipliers
@@ -255,3 +265,27 @@ def test_failure_is_reported_with_the_last_iterate(corridor: Scenario) -> None:
     assert res.status == Status.FAILED and not res.status.converged
     assert "no collision-free" in res.message
     np.testing.assert_allclose(res.poses, res.warm["poses"])
+
+
+# ----------------------------------------------------------------------------- planning methods
+def test_methods_are_registered_with_their_configs() -> None:
+    assert METHODS["adam"].config_cls is AdamPlannerConfig and METHODS["nfomp"].config_cls is NfompConfig
+    assert METHODS["replan"].config_cls is ReplanConfig
+    assert make_config("nfomp", {}).dynamic is False and make_config("adam", {}).dynamic is True
+    assert make_config("adam", {"iterations": 5}).solver().iterations == 5
+    with pytest.raises(ValueError, match="unknown option"):
+        make_config("adam", {"iteration": 5})
+    with pytest.raises(ValueError, match="nfomp"):
+        run_adam(None, None, 0, AdamPlannerConfig(dynamic=False))
+    with pytest.raises(ValueError, match="adam"):
+        run_nfomp(None, None, 0, NfompConfig(dynamic=True))
+    with pytest.raises(ValueError, match="interval_s"):
+        ReplanConfig(interval_s=0.0)
+
+
+def test_frozen_snapshot_holds_every_obstacle_at_its_current_pose() -> None:
+    sc = load_scenario("crossing")
+    snap = frozen_at(sc, 7.5)
+    now = sc.moving_obstacles[0].pose_at(np.array([7.5]))
+    for t in (0.0, 7.5, 30.0):
+        np.testing.assert_allclose(snap.moving_obstacles[0].pose_at(np.array([t])), now)
