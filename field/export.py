@@ -10,7 +10,10 @@ Two forms map a ``4 x k`` matrix of poses (rows x, y, theta, t) to a ``1 x k`` r
   ``k x 4k`` block-row Jacobian (one 1 x 4 block per pose), whose Jacobian in turn is a callback
   returning each pose's 4 x 4 Hessian block in the sparse layout CasADi asks for. The sparsity
   of both is declared, so an NLP's Lagrangian Hessian stays block-diagonal in the field part.
-  Third derivatives are not provided (IPOPT needs two).
+  Third derivatives are not provided (IPOPT needs two). The callbacks share a one-batch cache
+  (:class:`field.kernels.CachedEvaluator`), so the Hessian at the poses of the last gradient
+  costs only the second-order pass. Being Python callbacks, the fast form works in MX graphs
+  only (not SX, not ``expand``, code generation or serialisation); use the plain form there.
 
 CasADi keeps only a raw pointer to a Python callback, so a callback collected by Python while an
 NLP still uses it would crash the process. The fast form is therefore returned as the value
