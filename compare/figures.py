@@ -353,9 +353,9 @@ def plot_speeds(scenario, records: Sequence[Record], path: Path) -> Path:
     return _save(fig, path)
 
 
-def animate(scenario, records: Sequence[Record], path: Path, fps: int = 10, max_frames: int = 120) -> Path:
+def animate(scenario, records: Sequence[Record], path: Path, fps: int = 10, max_frames: int = 80) -> Path:
     """A GIF of every method's ego (one colour per method, first seed) and the moving cars (red)."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.animation import PillowWriter
 
     methods = list(dict.fromkeys(r["method"] for r in records))
     colors = method_colors(methods)
@@ -407,9 +407,15 @@ def animate(scenario, records: Sequence[Record], path: Path, fps: int = 10, max_
         clock.set_text(f"t = {t:5.1f} s")
         return [clock]
 
-    anim = FuncAnimation(fig, frame, frames=len(times), blit=False)
+    frame(0)
+    fig.canvas.draw()
+    fig.set_layout_engine("none")  # lay out once: constrained layout on every frame costs most of the time
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=70)
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi=70):
+        for i in range(len(times)):  # one draw per frame (FuncAnimation adds an idle redraw)
+            frame(i)
+            writer.grab_frame()
     plt.close(fig)
     return path

@@ -2,8 +2,8 @@
 
 The method ``ompl`` plans a geometric path in OMPL's SE(2) car spaces (Dubins: forward only, or
 Reeds-Shepp: forward and reverse, both with the ego's minimum turning radius 1 / max_curvature)
-with an asymptotically optimal planner (RRT*, Informed RRT*, BIT*, or plain RRT), shortest path
-length as the objective. The state validity checker is the exact ground truth of the static map
+with an asymptotically optimal planner (BIT* by default; RRT*, Informed RRT*, or plain RRT),
+shortest path length as the objective. The state validity checker is the exact ground truth of the static map
 (``geometry.collision_mask`` with the moving obstacles left out); OMPL's motion validator checks
 poses along each edge at ``check_resolution`` of the space's extent.
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from dnfomp_nlp.geometry import collision_mask
 from dnfomp_nlp.registry import METHODS, MethodOutput, register_method
-from dnfomp_nlp.trajectory import Trajectory
+from dnfomp_nlp.trajectory import Trajectory, wrap_angle
 from formulations.status import Status
 
 try:
@@ -47,16 +47,18 @@ SPACES = {"dubins": "DubinsStateSpace", "reedsshepp": "ReedsSheppStateSpace"}
 class OmplConfig:
     """Settings of the OMPL peer.
 
-    planner: a key of ``PLANNERS``. space: a key of ``SPACES`` ("dubins" never reverses, as the
+    planner: a key of ``PLANNERS``; BIT* by default because RRT* and Informed RRT* assume a symmetric
+    distance, which the Dubins space is not (OMPL warns; use them with "reedsshepp").
+    space: a key of ``SPACES`` ("dubins" never reverses, as the
     other methods; "reedsshepp" may, which shows as cusps). time_limit: planning time in s, spent in
     ``slices`` equal parts so that the best path length can be traced over time (the anytime planners
     keep improving between slices). check_resolution: edge collision-check step as a fraction of the
     space's maximum extent. simplify: run OMPL's path simplifier (shortcutting) on the result.
     """
 
-    planner: str = "rrtstar"
+    planner: str = "bitstar"
     space: str = "dubins"
-    time_limit: float = 2.0
+    time_limit: float = 5.0
     slices: int = 10
     check_resolution: float = 0.002
     simplify: bool = True
@@ -117,7 +119,7 @@ def _setup(scenario, config: OmplConfig):
     for st, pose in ((start, scenario.start), (goal, scenario.goal)):
         st.setX(pose.x)
         st.setY(pose.y)
-        st.setYaw(pose.theta)
+        st.setYaw(float(wrap_angle(pose.theta)))  # SO(2) bounds are [-pi, pi); pi itself is "invalid"
     ss.setStartAndGoalStates(start, goal)
     si = ss.getSpaceInformation()
     si.setStateValidityCheckingResolution(config.check_resolution)

@@ -53,6 +53,7 @@ QUICK_OPTIONS: dict[str, dict[str, Any]] = {
     "sqp_osqp": {"max_iter": 60},
     "adam": {"iterations": 400},
     "nfomp": {"iterations": 400},
+    "ompl": {"time_limit": 2.0},
 }
 
 
@@ -312,7 +313,8 @@ def make_figures(job: Job, out: JobOutput, s: Settings, folder: Path) -> list[Pa
             paths.append(figures.plot_field_slice(scenario, record, result.field, folder / "field_slice.png"))
             break
     if s.animate:
-        paths.append(figures.animate(scenario, mine, folder / "animation.gif"))
+        frames = 40 if s.quick else 80
+        paths.append(figures.animate(scenario, mine, folder / "animation.gif", max_frames=frames))
     return paths
 
 
@@ -321,11 +323,12 @@ def footer(job: Job, out: JobOutput, s: Settings) -> list[str]:
     lines = [
         "time: the method's own time (field training + build + solve + verification), without the shared "
         f"A* start ({astar});",
-        "every method trains its own collision field from the same A* start with its own seed; "
+        "every field-based method trains its own collision field from the same A* start with its own seed; "
         "collision-free is the exact geometry on the densified trajectory, moving car included;",
         "clearance to car: smallest ego-to-moving-car distance over the trajectory (m); "
         "residuals: max over poses; cost: trajectory_cost of the final trajectory (same for every method).",
     ]
+    lines += [f"{m}: {METHODS[m].description}" for m in s.methods]
     if not job.shared:
         lines.append("random: each seed plans on its own random_city(seed) map.")
     if s.quick:
