@@ -58,13 +58,14 @@ class SqpConfig:
 
     hessian: "gauss_newton" (the Nlp's ``hess_gn``, PSD) or "exact_regularised" (exact Hessian of the
     Lagrangian shifted by its most negative eigenvalue; a dense eigen-decomposition per iteration, there
-    for comparison). lm_*: the Levenberg-Marquardt shift mu (units of H). penalty_*: the l1 merit's nu.
-    armijo: sufficient-decrease fraction; backtrack: step shrink factor; min_alpha: smallest step tried;
-    max_qp_retries: QP re-solves with a larger mu after a rejected step. elastic_*: the elastic QP used
-    when the linearised constraints are inconsistent. osqp_*: OSQP settings. ``polishing`` recovers the
-    active set and solves it exactly, so loose ADMM tolerances still give exact steps (on the crossing
-    NLP eps 1e-3 needs ~40x fewer ADMM iterations than 1e-5, same steps); a QP whose polishing fails is
-    re-solved warm at ``osqp_eps_refine``.
+    for comparison). lm_*: the Levenberg-Marquardt shift mu (units of H), divided by lm_decrease after a
+    full step, multiplied by lm_increase after a step shorter than lm_short_step or a rejected QP step.
+    penalty_*: the l1 merit's nu. armijo: sufficient-decrease fraction; backtrack: step shrink factor;
+    min_alpha: smallest step tried; max_qp_retries: QP re-solves with a larger mu after a rejected
+    step. elastic_*: the elastic QP used when the linearised constraints are inconsistent.
+    osqp_*: OSQP settings. ``polishing`` recovers the active set and solves it exactly, so loose ADMM
+    tolerances still give exact steps (on the crossing NLP eps 1e-3 needs ~40x fewer ADMM iterations
+    than 1e-5, same steps); a QP whose polishing fails is re-solved warm at ``osqp_eps_refine``.
     """
 
     max_iter: int = 200
@@ -79,6 +80,7 @@ class SqpConfig:
     lm_max: float = 1e8
     lm_increase: float = 10.0
     lm_decrease: float = 3.0
+    lm_short_step: float = 0.1
     penalty_init: float = 1.0
     penalty_margin: float = 0.1
     armijo: float = 1e-4
@@ -443,7 +445,7 @@ class _Setup:
 
 def _setup(nlp: Any, config: SqpConfig) -> _Setup:
     cache = getattr(nlp, "cache", None)
-    key = ("sqp_osqp", config.hessian, osqp_settings(config).__repr__())
+    key = ("sqp_osqp", config)  # the workspaces hold OSQP settings taken from the config
     if cache is not None and key in cache:
         return cache[key]
     hess_fn = _exact_hessian_fn(nlp) if config.hessian == "exact_regularised" else nlp.hess_gn
@@ -603,6 +605,17 @@ def _find_step(nlp: Any, ws: _Setup, point: Point, lin: _Linearisation, lam: np.
 # The solver.
 
 
+def _adapt_lm(mu: float, alpha: float, config: SqpConfig) -> float:
+    """Levenberg-Marquardt rule on the accepted step length: a full step trusts the QP model more (mu
+    down), a step cut below ``lm_short_step`` says the model is poor at that length (mu up), as with a
+    ReLU field whose linearisation holds only up to the next activation kink."""
+    if alpha == 1.0:
+        return max(mu / config.lm_decrease, config.lm_min)
+    if alpha < config.lm_short_step:
+        return min(mu * config.lm_increase, config.lm_max)
+    return mu
+
+
 def _check_nlp(nlp: Any, z0: np.ndarray) -> None:
     for name in ("nz", "f", "g", "grad_f", "jac_g", "lbz", "ubz", "lbg", "ubg", "unpack"):
         if not hasattr(nlp, name):
@@ -694,8 +707,7 @@ def solve(nlp: Any, z0: np.ndarray | None = None, config: SqpConfig = SqpConfig(
         n_elastic += int(step.elastic)
         point = step.point
         lam = lam + step.alpha * (step.y - lam)
-        if step.alpha == 1.0:
-            mu = max(mu / config.lm_decrease, config.lm_min)
+        mu = _adapt_lm(mu, step.alpha, config)
         history.append(point)
         trace.append(_trace_row(it, t_start, point, step, mu, nu, kkt))
 
