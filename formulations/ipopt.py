@@ -30,6 +30,10 @@ class IpoptConfig:
     start near the solution with a small barrier parameter and small bound pushes, so IPOPT does
     not first move the iterate away from the bounds it sits on. mu_init 1e-6 took 3-5 iterations
     after a small obstacle change where 1e-4 took 5-13 (tests/test_ipopt.py's road, N = 30).
+    acceptable_*: IPOPT's looser stop ("acceptable" status, not "solved"): all of them must hold for
+    acceptable_iter iterations in a row. A ReLU field is piecewise linear, so at a kink the dual
+    infeasibility stalls while the iterate no longer moves; a planner can then stop on a stationary
+    objective (acceptable_obj_change_tol) with the constraints still met to acceptable_constr_viol_tol.
     record_iterates: keep every iterate (for the per-iteration wall time and the best iterate of a
     failed solve); costs one copy of z per iteration.
     """
@@ -39,6 +43,8 @@ class IpoptConfig:
     constr_viol_tol: float = 1e-8
     acceptable_tol: float = 1e-6
     acceptable_iter: int = 15
+    acceptable_constr_viol_tol: float = 1e-8
+    acceptable_obj_change_tol: float = 1e20
     linear_solver: str = "mumps"
     hessian: str = "exact"
     print_level: int = 0
@@ -62,6 +68,8 @@ def ipopt_options(config: IpoptConfig, warm: bool) -> dict[str, Any]:
         "constr_viol_tol": config.constr_viol_tol,
         "acceptable_tol": config.acceptable_tol,
         "acceptable_iter": config.acceptable_iter,
+        "acceptable_constr_viol_tol": config.acceptable_constr_viol_tol,
+        "acceptable_obj_change_tol": config.acceptable_obj_change_tol,
         "linear_solver": config.linear_solver,
         "hessian_approximation": config.hessian,
         "print_level": config.print_level,
@@ -70,15 +78,17 @@ def ipopt_options(config: IpoptConfig, warm: bool) -> dict[str, Any]:
     }
     if warm:
         push = config.warm_bound_push
-        opts.update({
-            "warm_start_init_point": "yes",
-            "mu_init": config.warm_mu_init,
-            "warm_start_bound_push": push,
-            "warm_start_bound_frac": push,
-            "warm_start_slack_bound_push": push,
-            "warm_start_slack_bound_frac": push,
-            "warm_start_mult_bound_push": push,
-        })
+        opts.update(
+            {
+                "warm_start_init_point": "yes",
+                "mu_init": config.warm_mu_init,
+                "warm_start_bound_push": push,
+                "warm_start_bound_frac": push,
+                "warm_start_slack_bound_push": push,
+                "warm_start_slack_bound_frac": push,
+                "warm_start_mult_bound_push": push,
+            }
+        )
     return opts
 
 
@@ -148,8 +158,12 @@ def _trace(stats: dict, rec: _Recorder | None) -> list[dict[str, float]]:
     times = rec.times if rec is not None else []
     trace = []
     for i in range(len(objs)):
-        row = {"iter": float(i), "objective": float(objs[i]), "violation": float(inf_pr[i]),
-               "inf_du": float(inf_du[i]) if i < len(inf_du) else float("nan")}
+        row = {
+            "iter": float(i),
+            "objective": float(objs[i]),
+            "violation": float(inf_pr[i]),
+            "inf_du": float(inf_du[i]) if i < len(inf_du) else float("nan"),
+        }
         row["wall_s"] = float(times[i]) if i < len(times) else float("nan")
         trace.append(row)
     return trace
@@ -174,8 +188,13 @@ def solve(
     x0 = np.asarray(warm["x"] if z0 is None and warm is not None else z0, dtype=float).reshape(-1)
     if x0.size != nlp.nz:
         raise ValueError(f"start point must have {nlp.nz} entries, got {x0.size}")
-    args = {"x0": np.clip(x0, nlp.lbz, nlp.ubz), "lbx": nlp.lbz, "ubx": nlp.ubz,
-            "lbg": nlp.lbg, "ubg": nlp.ubg}
+    args = {
+        "x0": np.clip(x0, nlp.lbz, nlp.ubz),
+        "lbx": nlp.lbz,
+        "ubx": nlp.ubz,
+        "lbg": nlp.lbg,
+        "ubg": nlp.ubg,
+    }
     if use_warm:
         args["lam_x0"] = np.asarray(warm["lam_x"], dtype=float)
         args["lam_g0"] = np.asarray(warm["lam_g"], dtype=float)
@@ -199,8 +218,11 @@ def solve(
         trace=_trace(stats, rec),
         warm={"x": z, "lam_x": lam_x, "lam_g": lam_g},
         message=str(stats.get("return_status", "")),
-        extra={"violation": nlp.violation(z), "warm_started": use_warm,
-               "t_wall_total": float(stats.get("t_wall_total", seconds))},
+        extra={
+            "violation": nlp.violation(z),
+            "warm_started": use_warm,
+            "t_wall_total": float(stats.get("t_wall_total", seconds)),
+        },
     )
 
 

@@ -45,6 +45,7 @@ field export is a ``casadi.Callback`` and only MX graphs can call one.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -89,36 +90,111 @@ class NlpConfig:
             raise ValueError(f"dt_min must be a positive number of seconds, got {self.dt_min}")
 
 
-@dataclass
-class Nlp:
-    """A built NLP; see the module docstring for the meaning of every field."""
+@dataclass(frozen=True)
+class AnalyticPart:
+    """The field-independent part of an NLP: SX functions of z, bounds and the constraint layout.
+
+    Built once per (problem, weights, config) and shared by every NLP that only swaps the field:
+    CasADi caches the derivatives of a Function inside it, so the next solver instance on the same
+    part skips the (dominant) derivative generation.
+    """
 
     problem: Problem
     weights: Weights
     config: NlpConfig
     nz: int
-    ng: int
+    functions: (
+        ca.Function
+    )  # z -> (f, g, r, P): smooth objective, analytic constraints, LS residual, field points
+    jac_r: ca.Function  # z -> dr/dz (sparse)
+    g_slices: dict[str, slice]
+    lbg: np.ndarray
+    ubg: np.ndarray
+    lbz: np.ndarray
+    ubz: np.ndarray
+    n_field_points: int
+
+
+@dataclass
+class Nlp:
+    """A built NLP; see the module docstring for the meaning of every field.
+
+    The derivative functions (grad_f, jac_g, hess_gn) are built on first use.
+    """
+
+    analytic: AnalyticPart
     z: ca.MX
     f_expr: ca.MX
     g_expr: ca.MX
-    f: ca.Function
-    g: ca.Function
-    grad_f: ca.Function
-    jac_g: ca.Function
-    hess_gn: ca.Function
-    residual: ca.Function  # z -> r, the least-squares residual of the objective
-    lbz: np.ndarray
-    ubz: np.ndarray
+    h_gn_expr: ca.MX
     lbg: np.ndarray
     ubg: np.ndarray
     g_slices: dict[str, slice]
-    n_field_points: int
+    lbz: np.ndarray
+    ubz: np.ndarray
     field_fn: Any = None
     cache: dict[str, Any] = field(default_factory=dict)  # per-NLP solver instances (formulations.ipopt)
+
+    problem = property(lambda self: self.analytic.problem)
+    weights = property(lambda self: self.analytic.weights)
+    config = property(lambda self: self.analytic.config)
+    nz = property(lambda self: self.analytic.nz)
+    n_field_points = property(lambda self: self.analytic.n_field_points)
+
+    @property
+    def ng(self) -> int:
+        return int(self.lbg.size)
 
     @property
     def n_poses(self) -> int:
         return self.problem.n_poses
+
+    def _fn(self, name: str, expr_fn) -> ca.Function:
+        key = ("fn", name)
+        if key not in self.cache:
+            self.cache[key] = ca.Function(name, [self.z], [expr_fn()])
+        return self.cache[key]
+
+    @property
+    def f(self) -> ca.Function:
+        return self._fn("f", lambda: self.f_expr)
+
+    @property
+    def g(self) -> ca.Function:
+        return self._fn("g", lambda: self.g_expr)
+
+    @property
+    def grad_f(self) -> ca.Function:
+        return self._fn("grad_f", lambda: ca.gradient(self.f_expr, self.z))
+
+    @property
+    def jac_g(self) -> ca.Function:
+        return self._fn("jac_g", lambda: ca.jacobian(self.g_expr, self.z))
+
+    @property
+    def hess_gn(self) -> ca.Function:
+        return self._fn("hess_gn", lambda: self.h_gn_expr)
+
+    @property
+    def residual(self) -> ca.Function:
+        """z -> r, the least-squares residual of the objective (0.5 ||r||^2 is its smooth part)."""
+        return self._fn("residual", lambda: self.analytic.functions(self.z)[2])
+
+    def with_trust_region(self, z: np.ndarray, radius: np.ndarray) -> Nlp:
+        """The same NLP with the variable bounds narrowed to ``z +- radius`` (both (nz,), inf = free).
+
+        A learned field is only right near where it was trained; an outer loop keeps each solve there.
+        """
+        z, radius = np.asarray(z, dtype=float).reshape(-1), np.asarray(radius, dtype=float).reshape(-1)
+        if z.size != self.nz or radius.size != self.nz or np.any(radius <= 0):
+            raise ValueError(f"z and radius need {self.nz} entries, radius > 0")
+        lo = np.maximum(self.analytic.lbz, z - radius)
+        hi = np.minimum(self.analytic.ubz, z + radius)
+        return dataclasses.replace(self, lbz=lo, ubz=np.maximum(hi, lo), cache=self.cache)
+
+    def with_field(self, field_fn: ca.Function | None) -> Nlp:
+        """The same NLP with another field (same k), reusing the analytic part and its derivatives."""
+        return build_nlp(self.problem, self.weights, field_fn, self.config, analytic=self.analytic)
 
     def pack(self, poses: np.ndarray) -> np.ndarray:
         """(N, 4) poses -> z (nz,). The end poses of ``poses`` are ignored, except the goal time."""
@@ -234,10 +310,9 @@ def _check_field(field_fn: Any, k: int, config: NlpConfig) -> None:
         )
 
 
-def build_nlp(problem: Problem, weights: Weights, field_fn: ca.Function | None, config: NlpConfig) -> Nlp:
-    """Build the NLP of ``problem``; ``field_fn`` maps 4 x k poses to 1 x k logits, k = n_field_points."""
+def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> AnalyticPart:
+    """The field-independent SX part of the NLP (see :class:`AnalyticPart`)."""
     k = n_field_points(problem, config)
-    _check_field(field_fn, k, config)
     nz = 4 * (problem.n_poses - 2) + 1
     zs = ca.SX.sym("z", nz)
     x, y, th, t = _trajectory_vectors(problem, zs)
@@ -246,13 +321,54 @@ def build_nlp(problem: Problem, weights: Weights, field_fn: ca.Function | None, 
     pts = _field_points(x, y, th, t, config) if k else ca.SX(4, 0)
     f_sx = _objective_terms(problem, weights, config, x, y, th, t)
     g_sx = ca.vertcat(*(b[1] for b in blocks))
-    analytic = ca.Function("analytic", [zs], [f_sx, g_sx, r_sx, pts], ["z"], ["f", "g", "r", "P"])
-    jr = ca.Function("jac_r", [zs], [ca.jacobian(r_sx, zs)])
+    slices, lbg, ubg, start = {}, [], [], 0
+    m = problem.n_poses - 1
+    for name, _, lo, hi in blocks:
+        slices[name] = slice(start, start + m)
+        lbg.append(np.full(m, lo))
+        ubg.append(np.full(m, hi))
+        start += m
+    lbz, ubz = _variable_bounds(problem, config)
+    return AnalyticPart(
+        problem=problem,
+        weights=weights,
+        config=config,
+        nz=nz,
+        functions=ca.Function("analytic", [zs], [f_sx, g_sx, r_sx, pts], ["z"], ["f", "g", "r", "P"]),
+        jac_r=ca.Function("jac_r", [zs], [ca.jacobian(r_sx, zs)]),
+        g_slices=slices,
+        lbg=np.concatenate(lbg),
+        ubg=np.concatenate(ubg),
+        lbz=lbz,
+        ubz=ubz,
+        n_field_points=k,
+    )
 
-    z = ca.MX.sym("z", nz)
-    f_ls, g_an, _, p_mx = analytic(z)
+
+def build_nlp(
+    problem: Problem,
+    weights: Weights,
+    field_fn: ca.Function | None,
+    config: NlpConfig,
+    analytic: AnalyticPart | None = None,
+) -> Nlp:
+    """Build the NLP of ``problem``; ``field_fn`` maps 4 x k poses to 1 x k logits, k = n_field_points.
+
+    analytic: a part built before for the same problem, weights and config (``Nlp.with_field`` passes
+    it), so that swapping the field does not regenerate the analytic derivatives.
+    """
+    if analytic is None:
+        analytic = build_analytic(problem, weights, config)
+    elif (analytic.problem, analytic.weights, analytic.config) != (problem, weights, config):
+        raise ValueError("analytic part was built for another problem, weights or config")
+    k = analytic.n_field_points
+    _check_field(field_fn, k, config)
+    z = ca.MX.sym("z", analytic.nz)
+    f_ls, g_an, _, p_mx = analytic.functions(z)
     f_expr, g_parts = f_ls, [g_an]
-    h_gn = ca.mtimes(jr(z).T, jr(z))
+    jr = analytic.jac_r(z)
+    h_gn = ca.mtimes(jr.T, jr)
+    slices, lbg, ubg = dict(analytic.g_slices), [analytic.lbg], [analytic.ubg]
     if k:
         logits = field_fn(p_mx).T
         if config.collision == "penalty":
@@ -264,29 +380,20 @@ def build_nlp(problem: Problem, weights: Weights, field_fn: ca.Function | None, 
             h_gn = h_gn + ca.mtimes(jf.T, ca.mtimes(ca.diag(c * beta * sig * (1 - sig)), jf))
         else:
             g_parts.append(logits)
-    g_expr = ca.vertcat(*g_parts)
-
-    slices, lbg, ubg, start = {}, [], [], 0
-    m = problem.n_poses - 1
-    for name, _, lo, hi in blocks:
-        slices[name] = slice(start, start + m)
-        lbg.append(np.full(m, lo))
-        ubg.append(np.full(m, hi))
-        start += m
-    if k and config.collision == "constraint":
-        slices["collision"] = slice(start, start + k)
-        lbg.append(np.full(k, -np.inf))
-        ubg.append(np.full(k, -float(config.collision_margin)))
-    lbz, ubz = _variable_bounds(problem, config)
+            start = analytic.lbg.size
+            slices["collision"] = slice(start, start + k)
+            lbg.append(np.full(k, -np.inf))
+            ubg.append(np.full(k, -float(config.collision_margin)))
     return Nlp(
-        problem=problem, weights=weights, config=config, nz=nz, ng=int(g_expr.numel()), z=z,
-        f_expr=f_expr, g_expr=g_expr,
-        f=ca.Function("f", [z], [f_expr]),
-        g=ca.Function("g", [z], [g_expr]),
-        grad_f=ca.Function("grad_f", [z], [ca.gradient(f_expr, z)]),
-        jac_g=ca.Function("jac_g", [z], [ca.jacobian(g_expr, z)]),
-        hess_gn=ca.Function("hess_gn", [z], [h_gn]),
-        residual=ca.Function("residual", [zs], [r_sx]),
-        lbz=lbz, ubz=ubz, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg),
-        g_slices=slices, n_field_points=k, field_fn=field_fn,
+        analytic=analytic,
+        z=z,
+        f_expr=f_expr,
+        g_expr=ca.vertcat(*g_parts),
+        h_gn_expr=h_gn,
+        lbg=np.concatenate(lbg),
+        ubg=np.concatenate(ubg),
+        g_slices=slices,
+        field_fn=field_fn,
+        lbz=analytic.lbz.copy(),
+        ubz=analytic.ubz.copy(),
     )

@@ -13,8 +13,14 @@ from formulations.status import Status
 
 N = 30
 SPEED = 40 / 3.6
-ROAD = Problem(start=(0.0, 0.0, 0.0), goal=(60.0, 3.0, 0.0), desired_speed=SPEED, max_curvature=0.2,
-               bounds=(-5.0, -8.0, 65.0, 8.0), n_poses=N)
+ROAD = Problem(
+    start=(0.0, 0.0, 0.0),
+    goal=(60.0, 3.0, 0.0),
+    desired_speed=SPEED,
+    max_curvature=0.2,
+    bounds=(-5.0, -8.0, 65.0, 8.0),
+    n_poses=N,
+)
 
 
 def moving_disc(k: int, x0: float = 30.0, y0: float = -6.0, vy: float = 2.0, radius: float = 3.5):

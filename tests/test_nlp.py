@@ -13,8 +13,14 @@ from formulations.problem import Problem, Weights, trajectory_cost
 
 N = 20
 SPEED = 40 / 3.6
-PROBLEM = Problem(start=(0.0, 0.0, 0.0), goal=(40.0, 5.0, 0.3), desired_speed=SPEED, max_curvature=0.2,
-                  bounds=(-10.0, -20.0, 60.0, 20.0), n_poses=N)
+PROBLEM = Problem(
+    start=(0.0, 0.0, 0.0),
+    goal=(40.0, 5.0, 0.3),
+    desired_speed=SPEED,
+    max_curvature=0.2,
+    bounds=(-10.0, -20.0, 60.0, 20.0),
+    n_poses=N,
+)
 W = Weights()
 
 
@@ -94,8 +100,14 @@ def test_objective_and_constraints_equal_the_numpy_terms(velocity):
 
 def test_feasible_trajectory_objective_is_trajectory_cost():
     """On a straight trajectory at the desired speed every constraint holds and f is the shared cost."""
-    problem = Problem(start=(0.0, 0.0, 0.0), goal=(50.0, 0.0, 0.0), desired_speed=10.0, max_curvature=0.2,
-                      bounds=(-10.0, -10.0, 60.0, 10.0), n_poses=N)
+    problem = Problem(
+        start=(0.0, 0.0, 0.0),
+        goal=(50.0, 0.0, 0.0),
+        desired_speed=10.0,
+        max_curvature=0.2,
+        bounds=(-10.0, -10.0, 60.0, 10.0),
+        n_poses=N,
+    )
     nlp = build_nlp(problem, W, None, NlpConfig(collision="none"))
     xs = np.linspace(0, 50, N)
     p = np.c_[xs, 0 * xs, 0 * xs, xs / 10.0]
@@ -122,7 +134,7 @@ def test_sparsity_is_local():
     z = nlp.pack(wiggly_poses(3))
     jac = nlp.jac_g(z).sparsity()
     assert jac.size() == (nlp.ng, nlp.nz)
-    assert max(len(jac.get_col()[jac.colind()[c]:jac.colind()[c + 1]]) for c in range(nlp.nz)) < 20
+    assert max(len(jac.get_col()[jac.colind()[c] : jac.colind()[c + 1]]) for c in range(nlp.nz)) < 20
     rows, cols = np.array(jac.get_triplet())
     pose = np.minimum(cols // 4, N - 3)
     for r in np.unique(rows):

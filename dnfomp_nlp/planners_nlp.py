@@ -1,0 +1,431 @@
+"""NLP planners: the generic outer loop (field <-> solver) and the ``ipopt`` method.
+
+The outer loop, for any NLP solver (IPOPT here, SQP/OSQP in ``planners_sqp``)::
+
+    A* start -> train the field around it to a held-out accuracy target -> export it to CasADi
+    -> build the NLP -> solve -> check the solution against the exact geometry
+    -> collision-free, converged and the field accurate around the solution? stop
+    -> else refine the field around the solution, re-export, rebuild, warm-start the next solve.
+
+``run_nlp_outer_loop(scenario, initial, seed, config, solver_name, solve_fn, prepare_fn)`` takes the
+solver as two callables so a new solver reuses the loop unchanged; ``config`` is any dataclass with
+the fields of :class:`OuterLoopConfig` (the method's own config adds its solver options).
+``resolve_warm(previous, scenario)`` re-plans after a small change of the obstacles: a short field
+refine and a warm-started solve from the previous solution and multipliers.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dnfomp_nlp.geometry import check_trajectory, label_function
+from dnfomp_nlp.registry import MethodOutput, register_method
+from dnfomp_nlp.trajectory import Trajectory
+from field.export import to_casadi
+from field.model import CollisionField
+from field.training import FieldTrainer, TrainConfig
+from formulations import ipopt
+from formulations.nlp import Nlp, NlpConfig, build_nlp, n_field_points
+from formulations.problem import Problem, Weights, trajectory_cost
+from formulations.result import SolveResult
+from formulations.status import Status
+
+SolveFn = Callable[[Nlp, np.ndarray, "dict | None"], SolveResult]
+PrepareFn = Callable[[Nlp, bool], None]
+
+
+@dataclass(frozen=True)
+class OuterLoopConfig:
+    """The field/NLP settings every NLP method shares.
+
+    activation, hidden: the field network (paper: ReLU, 3 x 128); fourier_features: Fourier features
+    on (x, y) (NFOMP has them; 16 reached 0.93 held-out accuracy near the crossing A* path in 50
+    steps where 0 needed 400). field_form: "fast" or "plain" export.
+    n_rounds: maximum solve rounds (1 = no refinement). velocity, collision, collision_margin,
+    segment_u, dt_min: see :class:`formulations.nlp.NlpConfig`. target_accuracy: held-out accuracy
+    the first training must reach near the A* start (within train_max_steps); the field's accuracy
+    around each solution is reported per round. Rounds stop at the first converged, collision-free
+    solution. refine_steps: training steps per refinement round. focus_window_s: when
+    a solution collides, the refinement samples around its densified stretch within this many
+    seconds of the first collision (the collision set of a crossing car is a small part of the
+    (x, y, t) space near the path; samples along the whole path rarely land in it). trust_xy (m),
+    trust_t (s): each solve keeps every pose within this box of the round's start point, because
+    the field is only trained near it (without it IPOPT left the trained region and diverged on
+    the crossing scenario); a solution on the box edge starts another round.
+    """
+
+    activation: str = "relu"
+    hidden: tuple[int, ...] = (128, 128, 128)
+    fourier_features: int = 16
+    field_form: str = "fast"
+    n_rounds: int = 5
+    velocity: str = "max_speed"
+    collision: str = "penalty"
+    collision_margin: float = 1.0
+    segment_u: tuple[float, ...] = (0.5,)
+    dt_min: float = 1e-2
+    target_accuracy: float = 0.93
+    train_max_steps: int = 400
+    refine_steps: int = 50
+    focus_window_s: float = 2.0
+    trust_xy: float = 8.0
+    trust_t: float = 3.0
+    replan_refine_steps: int = 20
+
+    def __post_init__(self) -> None:
+        if self.n_rounds < 1:
+            raise ValueError(f"n_rounds must be at least 1, got {self.n_rounds}")
+        if not 0.5 < self.target_accuracy <= 1.0:
+            raise ValueError(f"target_accuracy is a fraction in (0.5, 1], got {self.target_accuracy}")
+
+
+@dataclass(frozen=True)
+class IpoptPlanConfig(OuterLoopConfig):
+    """The ``ipopt`` method: the outer loop plus IPOPT's options (see formulations.ipopt.IpoptConfig)."""
+
+    max_iter: int = 200
+    tol: float = 1e-8
+    hessian: str = "exact"
+    linear_solver: str = "mumps"
+    max_wall_time: float = 10.0
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = 15
+    acceptable_obj_change_tol: float = 1e20
+
+
+def loop_settings(config: Any) -> OuterLoopConfig:
+    """The OuterLoopConfig part of a method config (any dataclass having those fields)."""
+    names = [f.name for f in dataclasses.fields(OuterLoopConfig)]
+    missing = [n for n in names if not hasattr(config, n)]
+    if missing:
+        raise ValueError(f"{type(config).__name__} lacks the outer-loop fields {missing}")
+    return OuterLoopConfig(**{n: getattr(config, n) for n in names})
+
+
+def nlp_config(loop: OuterLoopConfig) -> NlpConfig:
+    return NlpConfig(
+        velocity=loop.velocity,
+        collision=loop.collision,
+        collision_margin=loop.collision_margin,
+        segment_u=tuple(loop.segment_u),
+        dt_min=loop.dt_min,
+    )
+
+
+def problem_of(scenario, n_poses: int) -> Problem:
+    """The solver-facing Problem of a scenario (plain numbers)."""
+    s, g = scenario.start, scenario.goal
+    return Problem(
+        start=(s.x, s.y, s.theta),
+        goal=(g.x, g.y, g.theta),
+        desired_speed=scenario.ego.desired_speed,
+        max_curvature=scenario.ego.max_curvature,
+        bounds=tuple(scenario.bounds),
+        n_poses=n_poses,
+    )
+
+
+@dataclass
+class WarmState:
+    """What a later warm re-solve needs: the field and its trainer, the last NLP data and solution."""
+
+    model: CollisionField
+    trainer: FieldTrainer
+    loop: OuterLoopConfig
+    problem: Problem
+    solver_name: str
+    solve_fn: SolveFn
+    prepare_fn: PrepareFn | None
+    poses: np.ndarray
+    warm: dict | None
+    seed: int
+    nlp: Nlp | None = None  # its analytic part (and derivatives) is reused by the re-solve
+
+
+def _new_field(scenario, loop: OuterLoopConfig, seed: int) -> CollisionField:
+    return CollisionField(
+        activation=loop.activation,
+        hidden=tuple(loop.hidden),
+        bounds=tuple(scenario.bounds),
+        t_range=(0.0, float(scenario.horizon_hint())),
+        dynamic=True,
+        fourier_features=loop.fourier_features,
+        seed=seed,
+    )
+
+
+def _build(
+    problem: Problem,
+    model: CollisionField,
+    loop: OuterLoopConfig,
+    prepare_fn,
+    warm: bool,
+    base: Nlp | None = None,
+) -> Nlp:
+    """Export the field with the right k and build the NLP (reusing ``base``'s analytic part).
+
+    Also builds the solver instance (``prepare_fn``) so that build and solve are timed apart.
+    """
+    cfg = nlp_config(loop)
+    k = n_field_points(problem, cfg)
+    fn = to_casadi(model, k, form=loop.field_form) if k else None
+    nlp = base.with_field(fn) if base is not None else build_nlp(problem, Weights(), fn, cfg)
+    if prepare_fn is not None:
+        prepare_fn(nlp, warm)
+    return nlp
+
+
+def _trust_radius(nlp: Nlp, loop: OuterLoopConfig) -> np.ndarray:
+    per_pose = [loop.trust_xy, loop.trust_xy, np.inf, loop.trust_t]
+    return np.append(np.tile(per_pose, nlp.n_poses - 2), loop.trust_t)
+
+
+def _at_trust_bound(nlp: Nlp, z: np.ndarray, tol: float = 1e-5) -> bool:
+    """Does the solution sit on a trust-region bound (not a map bound)? Then it may move further."""
+    lo = (nlp.lbz > nlp.analytic.lbz) & (z - nlp.lbz < tol)
+    hi = (nlp.ubz < nlp.analytic.ubz) & (nlp.ubz - z < tol)
+    return bool(np.any(lo | hi))
+
+
+def _field_accuracy(trainer: FieldTrainer, poses: np.ndarray) -> float:
+    return float(trainer.evaluate(poses)["accuracy"])
+
+
+def _refine_target(poses: np.ndarray, report, window_s: float) -> np.ndarray:
+    """Where to refine: the whole solution, or its densified stretch around the first collision."""
+    if report.first_collision is None or window_s <= 0:
+        return poses
+    dense = Trajectory.from_poses(poses).densified(max_ds=0.5, max_dt=0.05).poses
+    near = dense[np.abs(dense[:, 3] - report.first_collision["t"]) <= window_s]
+    return near if near.shape[0] >= 2 else poses
+
+
+def _round_trace(res: SolveResult, offset: float, round_index: int) -> list[dict[str, float]]:
+    return [
+        dict(row, wall_s=offset + row.get("wall_s", float("nan")), round=float(round_index))
+        for row in res.trace
+    ]
+
+
+def _better(a: dict | None, b: dict) -> bool:
+    """Is round b a better answer than a? Valid (converged and collision-free) first, then cost."""
+    if a is None:
+        return True
+    return (b["valid"], -b["cost"]) > (a["valid"], -a["cost"])
+
+
+def run_nlp_outer_loop(
+    scenario,
+    initial: Trajectory,
+    seed: int,
+    config: Any,
+    solver_name: str,
+    solve_fn: SolveFn,
+    prepare_fn: PrepareFn | None = None,
+) -> MethodOutput:
+    """The field-refinement loop around an NLP solver; see the module docstring.
+
+    solve_fn(nlp, z0, warm) -> SolveResult (warm is None or the previous result's ``warm``);
+    prepare_fn(nlp, warm: bool) builds the solver instance so that build and solve are timed apart.
+    Returns the best round's trajectory (valid rounds first, then the lowest trajectory_cost).
+    """
+    loop = loop_settings(config)
+    t_start = time.perf_counter()
+    timings = {"field_training": 0.0, "build": 0.0, "solve": 0.0, "check": 0.0}
+    problem = problem_of(scenario, initial.n)
+
+    t0 = time.perf_counter()
+    model = _new_field(scenario, loop, seed)
+    trainer = FieldTrainer(model, label_function(scenario), TrainConfig(), seed)
+    trainer.train_to_accuracy(
+        initial.poses, target_accuracy=loop.target_accuracy, max_steps=loop.train_max_steps
+    )
+    timings["field_training"] += time.perf_counter() - t0
+
+    z0, warm, best, trace, iterations, rounds, history, base = None, None, None, [], 0, 0, [], None
+    for r in range(loop.n_rounds):
+        rounds = r + 1
+        t0 = time.perf_counter()
+        base = _build(problem, model, loop, prepare_fn, warm is not None, base)
+        if z0 is None:
+            z0 = base.pack(initial.poses)
+        nlp = base.with_trust_region(z0, _trust_radius(base, loop))
+        timings["build"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = solve_fn(nlp, z0, warm)
+        timings["solve"] += time.perf_counter() - t0
+        iterations += res.iterations
+        trace += _round_trace(res, t0 - t_start, r)
+
+        t0 = time.perf_counter()
+        report = check_trajectory(scenario, res.poses)
+        accuracy = _field_accuracy(trainer, res.poses)
+        timings["check"] += time.perf_counter() - t0
+        valid = bool(res.status.converged and report.collision_free)
+        at_bound = _at_trust_bound(nlp, res.warm["x"])
+        entry = {
+            "round": r,
+            "res": res,
+            "report": report,
+            "valid": valid,
+            "accuracy": accuracy,
+            "cost": trajectory_cost(res.poses, problem),
+        }
+        history.append(
+            {
+                "round": r + 1,
+                "status": res.status.value,
+                "iterations": res.iterations,
+                "solve_s": res.seconds,
+                "collision_free": report.collision_free,
+                "field_accuracy": accuracy,
+                "cost": entry["cost"],
+                "at_trust_bound": at_bound,
+                "first_collision": report.first_collision,
+            }
+        )
+        if _better(best, entry):
+            best = entry
+        if valid:
+            break
+        if r + 1 < loop.n_rounds:
+            t0 = time.perf_counter()
+            trainer.refine(_refine_target(res.poses, report, loop.focus_window_s), loop.refine_steps)
+            timings["field_training"] += time.perf_counter() - t0
+            z0, warm = res.warm["x"], res.warm
+
+    res = best["res"]
+    state = WarmState(
+        model=model,
+        trainer=trainer,
+        loop=loop,
+        problem=problem,
+        solver_name=solver_name,
+        solve_fn=solve_fn,
+        prepare_fn=prepare_fn,
+        poses=res.poses,
+        warm=res.warm,
+        seed=seed,
+        nlp=base,
+    )
+    return MethodOutput(
+        trajectory=Trajectory.from_poses(res.poses),
+        status=res.status,
+        iterations=iterations,
+        objective=res.objective,
+        timings=timings,
+        trace=trace,
+        rounds=rounds,
+        field=model,
+        message=f"{solver_name}: {res.message}; best round {best['round'] + 1} of {rounds}",
+        extra={
+            "warm_state": state,
+            "field_accuracy": best["accuracy"],
+            "best_round": best["round"] + 1,
+            "rounds": history,
+            "solver": solver_name,
+        },
+    )
+
+
+def ipopt_config(config: IpoptPlanConfig) -> ipopt.IpoptConfig:
+    return ipopt.IpoptConfig(
+        max_iter=config.max_iter,
+        tol=config.tol,
+        hessian=config.hessian,
+        linear_solver=config.linear_solver,
+        max_wall_time=config.max_wall_time,
+        acceptable_tol=config.acceptable_tol,
+        acceptable_iter=config.acceptable_iter,
+        acceptable_obj_change_tol=config.acceptable_obj_change_tol,
+    )
+
+
+def ipopt_solver(config: IpoptPlanConfig) -> tuple[SolveFn, PrepareFn]:
+    """The (solve_fn, prepare_fn) pair of IPOPT for the outer loop."""
+    opts = ipopt_config(config)
+
+    def solve_fn(nlp: Nlp, z0: np.ndarray, warm: dict | None) -> SolveResult:
+        return ipopt.solve(nlp, z0, opts, warm=warm)
+
+    def prepare_fn(nlp: Nlp, warm: bool) -> None:
+        ipopt.prepare(nlp, opts, warm)
+
+    return solve_fn, prepare_fn
+
+
+@register_method(
+    "ipopt",
+    IpoptPlanConfig,
+    "DNFOMP as an NLP: IPOPT (MUMPS, exact Hessian) with the neural-field "
+    "constraint, field refined around each solution",
+)
+def run_ipopt(scenario, initial: Trajectory, seed: int, config: IpoptPlanConfig) -> MethodOutput:
+    solve_fn, prepare_fn = ipopt_solver(config)
+    return run_nlp_outer_loop(scenario, initial, seed, config, "ipopt", solve_fn, prepare_fn)
+
+
+@dataclass
+class WarmResolve:
+    """A warm re-solve: the new trajectory, its verdict and its timings (s)."""
+
+    trajectory: Trajectory
+    status: Status
+    iterations: int
+    collision_free: bool
+    timings: dict[str, float]
+    result: SolveResult
+    state: WarmState
+
+
+def resolve_warm(previous: Any, scenario, refine_steps: int | None = None) -> WarmResolve:
+    """Re-plan for ``scenario`` (the same map and ends, moved obstacles) from a previous plan.
+
+    previous: a PlanResult / MethodOutput of an NLP method (its ``extra["warm_state"]``), or a WarmState.
+    The field is refined for a few steps on the new labels around the previous solution, re-exported,
+    and the NLP solved warm from the previous solution and multipliers. The returned state chains.
+    """
+    state = previous if isinstance(previous, WarmState) else getattr(previous, "extra", {}).get("warm_state")
+    if state is None:
+        raise ValueError("previous must be a WarmState or the result of an NLP method (extra['warm_state'])")
+    steps = state.loop.replan_refine_steps if refine_steps is None else int(refine_steps)
+    timings = {}
+    t0 = time.perf_counter()
+    trainer = copy.deepcopy(state.trainer)  # the previous plan's field stays as it was
+    trainer.label_fn = label_function(scenario)
+    if steps > 0:
+        trainer.refine(state.poses, steps)
+    timings["field_training"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    nlp = _build(
+        state.problem, trainer.model, state.loop, state.prepare_fn, state.warm is not None, state.nlp
+    )
+    z0 = nlp.pack(state.poses)
+    nlp = nlp.with_trust_region(z0, _trust_radius(nlp, state.loop))
+    timings["build"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = state.solve_fn(nlp, z0, state.warm)
+    timings["solve"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    report = check_trajectory(scenario, res.poses)
+    timings["verification"] = time.perf_counter() - t0
+    timings["total"] = sum(timings.values())
+    new_state = dataclasses.replace(
+        state, model=trainer.model, trainer=trainer, poses=res.poses, warm=res.warm, nlp=nlp
+    )
+    return WarmResolve(
+        trajectory=Trajectory.from_poses(res.poses),
+        status=res.status,
+        iterations=res.iterations,
+        collision_free=bool(report.collision_free),
+        timings=timings,
+        result=res,
+        state=new_state,
+    )
