@@ -137,3 +137,10 @@ def test_export_is_a_snapshot():
     with torch.no_grad():
         model.out.bias.add_(1.0)
     np.testing.assert_array_equal(np.asarray(fun(p0)), before)
+
+
+def test_parity_static_field_and_zero_t_derivative():
+    model = field.CollisionField(activation="softplus", dynamic=False, bounds=syn.BOUNDS, seed=2)
+    field.check_field_parity(model, n=80, k=40)
+    _, grad, hess = evaluate(freeze(model), _pose_matrix(20).T, order=2)
+    assert np.all(grad[:, 3] == 0) and np.all(hess[:, 3, :] == 0) and np.all(hess[:, :, 3] == 0)
