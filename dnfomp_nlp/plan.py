@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from dataclasses import field as dc_field
 from typing import Any
 
-from dnfomp_nlp import planners_adam, planners_nlp  # noqa: F401  (register the methods)
+from dnfomp_nlp import planners_adam, planners_nlp, planners_sqp  # noqa: F401  (register the methods)
 from dnfomp_nlp.astar import astar_trajectory
 from dnfomp_nlp.geometry import CollisionReport, check_trajectory
 from dnfomp_nlp.metrics import path_metrics
