@@ -145,7 +145,9 @@ def run_ompl(scenario, initial: Trajectory, seed: int, config: OmplConfig) -> Me
         ss.solve(config.time_limit / config.slices)
         if ss.haveSolutionPath():
             trace.append({"iter": k + 1, "wall_s": time.perf_counter() - t0,
-                          "objective": float(ss.getSolutionPath().length()), "violation": math.nan,
+                          # path length (m) is not the other methods' loss: kept apart from "objective"
+                          "objective": math.nan, "path_length": float(ss.getSolutionPath().length()),
+                          "violation": math.nan,
                           "exact": float(ss.haveExactSolutionPath())})
     exact = bool(ss.haveExactSolutionPath())
     if ss.haveSolutionPath() and exact and config.simplify:
