@@ -5,7 +5,7 @@ callable and torch; it never imports the scenario code.
 """
 
 from field.activations import ACTIVATIONS
-from field.export import FieldParityError, check_field_parity, to_casadi
+from field.export import FieldParityError, check_field_parity, refresh_casadi, to_casadi
 from field.model import CollisionField, load_field, save_field
 from field.threads import DEFAULT_TORCH_THREADS, set_torch_threads
 from field.training import FieldTrainer, TrainConfig, TrainReport
@@ -20,6 +20,7 @@ __all__ = [
     "TrainReport",
     "check_field_parity",
     "load_field",
+    "refresh_casadi",
     "save_field",
     "set_torch_threads",
     "to_casadi",

@@ -52,13 +52,16 @@ def _plain_expression(ff: FrozenField, pmat: ca.MX) -> ca.MX:
     u = (pmat[0, :] - ff.centre[0]) * ff.scale[0]
     v = (pmat[1, :] - ff.centre[1]) * ff.scale[1]
     rows = [u, v]
+    q = [u, v]
     if ff.dynamic:
-        rows.append((pmat[3, :] - ff.centre[2]) * ff.scale[2])
+        tau = (pmat[3, :] - ff.centre[2]) * ff.scale[2]
+        rows.append(tau)
+        q.append(tau)
     harm = [float(h) for h in ff.harmonics]
     rows += [ca.cos(h * pmat[2, :]) for h in harm]
     rows += [ca.sin(h * pmat[2, :]) for h in harm]
     if ff.fourier is not None:
-        s = ca.mtimes(ca.DM(ff.fourier), ca.vertcat(u, v))
+        s = ca.mtimes(ca.DM(ff.fourier), ca.vertcat(*q[: ff.fourier.shape[1]]))
         rows += [ca.sin(s), ca.cos(s)]
     h = ca.vertcat(*rows)
     for w, b in zip(ff.weights, ff.biases, strict=True):
@@ -234,6 +237,31 @@ def to_casadi(model: CollisionField, k: int, form: str = "fast") -> ca.Function:
     if int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer number of poses, got {k!r}")
     return FORMS[form](freeze(model), int(k))
+
+
+def refresh_casadi(fun: ca.Function, model: CollisionField) -> None:
+    """Load the model's current weights into a fast-form export, in place.
+
+    Every CasADi graph and solver instance that holds ``fun`` (and its derivative callbacks, which
+    share the same evaluator) then evaluates the new weights, so an outer loop that refines the field
+    between solves keeps its NLP and its IPOPT instance (building one costs about 0.2 s, a warm
+    solve a few tens of ms). The architecture must be the one ``fun`` was exported from.
+    """
+    if not isinstance(fun, _FieldValue):
+        raise ValueError("only a fast-form export (to_casadi(..., form='fast')) can be refreshed in place")
+    ff = freeze(model)
+    old = fun.ev.ff
+    same = (
+        len(ff.weights) == len(old.weights)
+        and all(a.shape == b.shape for a, b in zip(ff.weights, old.weights, strict=True))
+        and (ff.fourier is None) == (old.fourier is None)
+        and (ff.fourier is None or ff.fourier.shape == old.fourier.shape)
+        and ff.act.name == old.act.name
+        and ff.dynamic == old.dynamic
+    )
+    if not same:
+        raise ValueError("refresh_casadi needs a model with the architecture the export was made from")
+    fun.ev.set_field(ff)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ class FrozenField:
     scale: tuple[float, float, float]
     dynamic: bool
     harmonics: np.ndarray  # (H,)
-    fourier: np.ndarray | None  # (m, 2)
+    fourier: np.ndarray | None  # (m, 2) on (u, v) or (m, 3) on (u, v, tau)
     weights: tuple[np.ndarray, ...]  # each (out, in)
     weights_t: tuple[np.ndarray, ...]  # each (in, out), contiguous, for the forward products
     biases: tuple[np.ndarray, ...]  # each (out,)
@@ -60,6 +60,11 @@ class FrozenField:
     @property
     def n_fourier(self) -> int:
         return 0 if self.fourier is None else int(self.fourier.shape[0])
+
+    def fourier_rates(self) -> list[tuple[int, np.ndarray]]:
+        """(pose column, d(B q)/d(that column) of shape (m,)) for each input of the Fourier layer."""
+        cols = (0, 1, 3)[: self.fourier.shape[1]]
+        return [(c, self.fourier[:, j] * self.scale[j]) for j, c in enumerate(cols)]
 
 
 def freeze(model: CollisionField) -> FrozenField:
@@ -90,14 +95,17 @@ def _encode(ff: FrozenField, p: np.ndarray, with_jac: bool):
     u = (p[:, 0] - ff.centre[0]) * ff.scale[0]
     v = (p[:, 1] - ff.centre[1]) * ff.scale[1]
     cols = [u[:, None], v[:, None]]
+    q = [u, v]
     if ff.dynamic:
-        cols.append(((p[:, 3] - ff.centre[2]) * ff.scale[2])[:, None])
+        tau = (p[:, 3] - ff.centre[2]) * ff.scale[2]
+        cols.append(tau[:, None])
+        q.append(tau)
     ht = p[:, 2:3] * ff.harmonics
     cos_h, sin_h = np.cos(ht), np.sin(ht)
     cols += [cos_h, sin_h]
     sin_s = cos_s = None
     if ff.fourier is not None:
-        s = np.stack([u, v], axis=1) @ ff.fourier.T
+        s = np.stack(q[: ff.fourier.shape[1]], axis=1) @ ff.fourier.T
         sin_s, cos_s = np.sin(s), np.cos(s)
         cols += [sin_s, cos_s]
     z = np.concatenate(cols, axis=1)
@@ -115,17 +123,14 @@ def _encode(ff: FrozenField, p: np.ndarray, with_jac: bool):
     tz[:, 2, c0 + nh : c0 + 2 * nh] = ff.harmonics * cos_h
     if ff.fourier is not None:
         f0, m = c0 + 2 * nh, ff.n_fourier
-        bx = ff.fourier[:, 0] * ff.scale[0]
-        by = ff.fourier[:, 1] * ff.scale[1]
-        tz[:, 0, f0 : f0 + m] = cos_s * bx
-        tz[:, 1, f0 : f0 + m] = cos_s * by
-        tz[:, 0, f0 + m :] = -sin_s * bx
-        tz[:, 1, f0 + m :] = -sin_s * by
+        for col, rate in ff.fourier_rates():
+            tz[:, col, f0 : f0 + m] = cos_s * rate
+            tz[:, col, f0 + m :] = -sin_s * rate
     return z, tz, (c0, cos_h, sin_h, sin_s, cos_s)
 
 
 def _encoding_curvature(ff: FrozenField, dz: np.ndarray, pieces) -> np.ndarray:
-    """sum_j dz_j * Hessian(z_j) wrt the pose, (K, 4, 4); only theta-theta and the (x, y) block."""
+    """sum_j dz_j * Hessian(z_j) wrt the pose, (K, 4, 4): theta-theta and the Fourier inputs' block."""
     c0, cos_h, sin_h, sin_s, cos_s = pieces
     nh = ff.n_harmonics
     h2 = ff.harmonics**2
@@ -134,11 +139,10 @@ def _encoding_curvature(ff: FrozenField, dz: np.ndarray, pieces) -> np.ndarray:
     if ff.fourier is not None:
         f0, m = c0 + 2 * nh, ff.n_fourier
         g = -(dz[:, f0 : f0 + m] * sin_s + dz[:, f0 + m :] * cos_s)
-        bx = ff.fourier[:, 0] * ff.scale[0]
-        by = ff.fourier[:, 1] * ff.scale[1]
-        out[:, 0, 0] = g @ (bx * bx)
-        out[:, 1, 1] = g @ (by * by)
-        out[:, 0, 1] = out[:, 1, 0] = g @ (bx * by)
+        rates = ff.fourier_rates()
+        for ca_, ra in rates:
+            for cb, rb in rates:
+                out[:, ca_, cb] = g @ (ra * rb)
     return out
 
 
@@ -247,6 +251,10 @@ class CachedEvaluator:
     """
 
     def __init__(self, ff: FrozenField):
+        self.set_field(ff)
+
+    def set_field(self, ff: FrozenField) -> None:
+        """Evaluate ``ff`` from now on (and forget the last batch, computed with the old weights)."""
         self.ff = ff
         self._key: bytes | None = None
         self._fwd: Forward | None = None

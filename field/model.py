@@ -7,7 +7,7 @@ then sin and cos), as NFOMP does. NFOMP's learnable per-harmonic phases are left
 linear layer sees both sin and cos of each harmonic, so a phase is already a linear combination.
 The feature vector, in this order, is what both CasADi exports mirror:
 ``[u, v, (tau if dynamic), cos(h theta) h=1..H, sin(h theta) h=1..H, sin(B q), cos(B q)]``
-with ``q = (u, v)``.
+with ``q = (u, v)``, or ``q = (u, v, tau)`` for a dynamic field with ``fourier_time``.
 """
 
 from __future__ import annotations
@@ -41,6 +41,12 @@ class CollisionField(nn.Module):
             on the synthetic problem (scripts/bench_field_training.py) they cut the held-out
             false-negative rate from 3-11 % to 1-3 % and let the softplus field reach 0.98.
         fourier_scale: standard deviation of the initial frequencies, in 1 / normalised unit.
+        fourier_time: for a dynamic field, the Fourier layer also takes the normalised time, so its
+            features are plane waves in (x, y, t): a car moving at constant velocity is a slanted
+            band in space-time, which such features express directly (our addition; NFOMP is static).
+            On crossing it raised the accuracy around the moving car after 600 steps from 0.70-0.73
+            to 0.86-0.89 (see the README). Off by default (the paper's field has no such features);
+            the NLP planners switch it on.
         theta_harmonics: number H of sin/cos harmonics of theta (at least 1).
         seed: seed of the weight initialisation.
     """
@@ -56,6 +62,7 @@ class CollisionField(nn.Module):
         fourier_scale: float = 4.0,
         theta_harmonics: int = 4,
         seed: int = 0,
+        fourier_time: bool = False,
     ):
         super().__init__()
         self.act = get_activation(activation)
@@ -81,10 +88,12 @@ class CollisionField(nn.Module):
             "fourier_scale": float(fourier_scale),
             "theta_harmonics": int(theta_harmonics),
             "seed": int(seed),
+            "fourier_time": bool(fourier_time),
         }
         self.dynamic = bool(dynamic)
         self.n_harmonics = int(theta_harmonics)
         self.n_fourier = int(fourier_features)
+        self.fourier_time = bool(fourier_time) and self.dynamic
         # normalisation u = (x - centre) * scale, scale = 2 / width
         self.centre = (
             (bounds[0] + bounds[2]) / 2,
@@ -97,9 +106,10 @@ class CollisionField(nn.Module):
         gen = torch.Generator().manual_seed(int(seed))
         self.fourier = None
         if self.n_fourier:
-            self.fourier = nn.Linear(2, self.n_fourier, bias=False)
+            q = 3 if self.fourier_time else 2
+            self.fourier = nn.Linear(q, self.n_fourier, bias=False)
             with torch.no_grad():
-                self.fourier.weight.copy_(torch.randn(self.n_fourier, 2, generator=gen) * fourier_scale)
+                self.fourier.weight.copy_(torch.randn(self.n_fourier, q, generator=gen) * fourier_scale)
         widths = (self.n_features, *hidden)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
         self.out = nn.Linear(hidden[-1], 1)
@@ -126,11 +136,12 @@ class CollisionField(nn.Module):
         v = (poses[:, 1:2] - self.centre[1]) * self.scale[1]
         parts = [u, v]
         if self.dynamic:
-            parts.append((poses[:, 3:4] - self.centre[2]) * self.scale[2])
+            tau = (poses[:, 3:4] - self.centre[2]) * self.scale[2]
+            parts.append(tau)
         ht = poses[:, 2:3] * self.harmonics.to(dtype)
         parts += [torch.cos(ht), torch.sin(ht)]
         if self.fourier is not None:
-            s = self.fourier(torch.cat([u, v], dim=1))
+            s = self.fourier(torch.cat([u, v, tau] if self.fourier_time else [u, v], dim=1))
             parts += [torch.sin(s), torch.cos(s)]
         return torch.cat(parts, dim=1)
 

@@ -53,6 +53,10 @@ class TrainConfig:
         memory_trajectories: earlier trajectories remembered by train_to_accuracy / refine.
         memory_fraction: share of segment points drawn around remembered trajectories when refining.
         n_heldout: size of the held-out set drawn around the trajectory for accuracy checks.
+        n_focus: points per batch drawn around the trainer's focus poses (see FieldTrainer), with
+            noise focus_sigma_xy (m) and focus_sigma_t (s). Our addition, not NFOMP's: a crossing car
+            occupies a tiny part of the (x, y, t) tube around a path, so samples around the path alone
+            rarely teach the field where and when it is.
     """
 
     lr: float = 1e-1
@@ -71,13 +75,17 @@ class TrainConfig:
     memory_trajectories: int = 4
     memory_fraction: float = 0.3
     n_heldout: int = 2000
+    n_focus: int = 64
+    focus_sigma_xy: float = 3.0
+    focus_sigma_t: float = 0.5
 
     def __post_init__(self):
         positive = ("lr", "batch_lr", "pos_weight", "n_heldout", "replay_capacity")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        nonneg = ("coarse_sigma_t", "sigma_theta", "fine_sigma_xy", "fine_sigma_t", "n_uniform", "n_replay")
+        nonneg = ("coarse_sigma_t", "sigma_theta", "fine_sigma_xy", "fine_sigma_t", "n_uniform", "n_replay",
+                  "n_focus", "focus_sigma_xy", "focus_sigma_t")
         for name in nonneg + ("replay_decay", "memory_trajectories"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -144,9 +152,14 @@ class FieldTrainer:
         label_fn: ``poses (K, 4) ndarray -> (K,) bool``, True where the ego at that pose collides.
         config: :class:`TrainConfig`.
         seed: seed of all sampling.
+        focus: optional ``(M, 4)`` poses where the field must be right even if no trajectory passes
+            there yet (the caller's choice: e.g. the moving obstacles' poses near the route, in space
+            and time, with the ego's heading there). Batches and the held-out set include points
+            around them; ``None`` keeps the plain NFOMP batch.
     """
 
-    def __init__(self, model: CollisionField, label_fn, config: TrainConfig | None = None, seed: int = 0):
+    def __init__(self, model: CollisionField, label_fn, config: TrainConfig | None = None, seed: int = 0,
+                 focus=None):
         if not isinstance(model, CollisionField):
             raise ValueError(f"model must be a field.CollisionField, got {type(model).__name__}")
         if not callable(label_fn):
@@ -169,6 +182,7 @@ class FieldTrainer:
         self._replay_age = np.zeros(0)
         self._replay_prob = np.zeros(0)
         self._memory: list[np.ndarray] = []
+        self.focus = None if focus is None or len(focus) == 0 else check_poses(focus, "focus")
 
     # -- sampling ---------------------------------------------------------------------------
     def _labels(self, poses: np.ndarray) -> np.ndarray:
@@ -189,6 +203,13 @@ class FieldTrainer:
         idx = resample_indices(weights, c.n_replay, self.rng)
         return add_noise(self._replay[idx], self.rng, c.fine_sigma_xy, c.sigma_theta, c.fine_sigma_t)
 
+    def _focus_points(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        c = self.config
+        if self.focus is None or n == 0:
+            return np.zeros((0, 4))
+        idx = rng.integers(0, self.focus.shape[0], size=n)
+        return add_noise(self.focus[idx], rng, c.focus_sigma_xy, c.sigma_theta, c.focus_sigma_t)
+
     def sample(self, traj_poses, use_memory: bool = False) -> np.ndarray:
         """One NFOMP batch ``(B, 4)`` around ``traj_poses (N, 4)``.
 
@@ -205,6 +226,7 @@ class FieldTrainer:
                 pts = self._around(old, s)
                 parts.append(pts[self.rng.choice(pts.shape[0], size=min(n_old, pts.shape[0]), replace=False)])
         parts.append(self._replay_points())
+        parts.append(self._focus_points(self.rng, c.n_focus))
         parts.append(uniform_points(c.n_uniform, self.bounds, self.t_range, self.rng))
         return np.concatenate(parts, axis=0)
 
@@ -241,12 +263,17 @@ class FieldTrainer:
     def heldout(self, traj_poses, n: int, seed: int = 12345) -> np.ndarray:
         """``(n, 4)`` held-out poses near the trajectory: segment points with the coarse noises.
 
+        With focus poses, a share n_focus / batch size of them is drawn around the focus instead.
         Drawn from their own generator (``seed``), so they are the same for every call.
         """
         traj = check_poses(traj_poses, "traj_poses", min_rows=2)
         rng = np.random.default_rng(seed)
         c = self.config
-        parts, total = [], 0
+        n_focus = 0
+        if self.focus is not None and c.n_focus:
+            per_batch = len(c.coarse_sigmas_xy) * (traj.shape[0] - 1) + c.n_focus
+            n_focus = int(round(n * c.n_focus / per_batch))
+        parts, total = [self._focus_points(rng, n_focus)], n_focus
         while total < n:
             for s in c.coarse_sigmas_xy:
                 pts = add_noise(segment_points(traj, rng), rng, s, c.sigma_theta, c.coarse_sigma_t)
