@@ -329,6 +329,28 @@ def label_function(scenario, include_moving: bool = True):
     return labels
 
 
+def moving_focus_poses(scenario, route_poses, radius: float = 15.0, dt: float = 0.25) -> np.ndarray:
+    """Where and when a moving obstacle comes near a route: ``(M, 4)`` poses for the field's focus.
+
+    Samples every obstacle's centre every ``dt`` seconds over ``[0, horizon_hint]`` and keeps the
+    samples within ``radius`` metres of some pose of ``route_poses (N, 4)``; each kept pose gets the
+    heading of the nearest route pose (the ego's heading there) and the obstacle's time. Empty
+    ``(0, 4)`` when nothing comes near.
+    """
+    route = _as_poses(route_poses)
+    if not scenario.moving_obstacles:
+        return np.zeros((0, 4))
+    ts = np.arange(0.0, scenario.horizon_hint() + dt, dt)
+    out = []
+    for ob in scenario.moving_obstacles:
+        p = ob.pose_at(ts)
+        d2 = (p[:, None, 0] - route[None, :, 0]) ** 2 + (p[:, None, 1] - route[None, :, 1]) ** 2
+        nearest = np.argmin(d2, axis=1)
+        keep = d2[np.arange(p.shape[0]), nearest] <= radius**2
+        out.append(np.stack([p[keep, 0], p[keep, 1], route[nearest[keep], 2], ts[keep]], axis=1))
+    return np.concatenate(out, axis=0)
+
+
 # ----------------------------------------------------------------------------- clearances
 def clearances(scenario, poses) -> tuple[np.ndarray, np.ndarray]:
     """Distances (m) from the ego footprint at each pose (K, 4) to the static map and to moving obstacles.
