@@ -37,10 +37,17 @@ from formulations.status import Status
 
 @dataclass(frozen=True)
 class AdamPlannerConfig(AdamConfig):
-    """AdamConfig plus the field: activation (paper: relu) and the trainer settings (None: defaults)."""
+    """AdamConfig plus the field and the weights.
+
+    activation: the field's (paper: relu); fourier_time: space-time Fourier features (off: the
+    paper's field; see field.CollisionField); training: the trainer settings (None: defaults);
+    weights: the loss weights (Table I by default; the sensitivity study varies them).
+    """
 
     activation: str = "relu"
     training: TrainConfig | None = None
+    fourier_time: bool = False
+    weights: Weights = Weights()
 
     def solver(self, **overrides: Any) -> AdamConfig:
         """The plain optimiser settings, with ``overrides`` applied."""
@@ -100,6 +107,7 @@ def make_field(scenario: Scenario, config: AdamPlannerConfig, seed: int) -> Coll
         bounds=tuple(scenario.bounds),
         t_range=(0.0, scenario.horizon_hint()),
         dynamic=config.dynamic,
+        fourier_time=config.fourier_time,
         seed=seed,
     )
 
@@ -153,7 +161,7 @@ def _run_single(
         trainer,
         make_checker(seen, include_moving),
         config.solver(),
-        Weights(),
+        config.weights,
         seed,
     )
     return _output(res, model)
@@ -226,7 +234,7 @@ def run_replan(scenario: Scenario, initial: Trajectory, seed: int, config: Repla
             trainer,
             make_checker(snapshot, True),
             solver,
-            Weights(),
+            config.weights,
             seed + k,
         )
         for key, value in _timings(res).items():

@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from dnfomp_nlp.geometry import check_trajectory, label_function
+from dnfomp_nlp.geometry import check_trajectory, label_function, moving_focus_poses
 from dnfomp_nlp.registry import MethodOutput, register_method
 from dnfomp_nlp.trajectory import Trajectory
-from field.export import to_casadi
+from field.export import refresh_casadi, to_casadi
 from field.model import CollisionField
 from field.training import FieldTrainer, TrainConfig
 from formulations import ipopt
@@ -45,39 +45,51 @@ PrepareFn = Callable[[Nlp, bool], None]
 class OuterLoopConfig:
     """The field/NLP settings every NLP method shares.
 
-    activation, hidden: the field network (paper: ReLU, 3 x 128); fourier_features: Fourier features
-    on (x, y) (NFOMP has them; 16 reached 0.93 held-out accuracy near the crossing A* path in 50
-    steps where 0 needed 400). field_form: "fast" or "plain" export.
-    n_rounds: maximum solve rounds (1 = no refinement). velocity, collision, collision_margin,
-    segment_u, dt_min: see :class:`formulations.nlp.NlpConfig`. target_accuracy: held-out accuracy
-    the first training must reach near the A* start (within train_max_steps); the field's accuracy
-    around each solution is reported per round. Rounds stop at the first converged, collision-free
-    solution. refine_steps: training steps per refinement round. focus_window_s: when
-    a solution collides, the refinement samples around its densified stretch within this many
-    seconds of the first collision (the collision set of a crossing car is a small part of the
-    (x, y, t) space near the path; samples along the whole path rarely land in it). trust_xy (m),
-    trust_t (s): each solve keeps every pose within this box of the round's start point, because
-    the field is only trained near it (without it IPOPT left the trained region and diverged on
-    the crossing scenario); a solution on the box edge starts another round.
+    activation, hidden: the field network (3 x 128 as the paper). The default activation is tanh, not
+    the paper's ReLU: IPOPT assumes twice-differentiable functions, and with a ReLU field it stalled at
+    the kinks (200 iterations without converging on most downtown/overpass runs) where a tanh field
+    converged in 20-60 iterations; "relu" stays available and is benchmarked beside it.
+    fourier_features, fourier_time: Fourier features, on (x, y, t) when fourier_time (see
+    field.CollisionField; off in the Adam baseline, which keeps the paper's field). field_form: "fast"
+    (refreshed in place between rounds, so one NLP and one IPOPT instance serve every round) or
+    "plain" (re-exported and rebuilt each round). n_rounds: maximum solve rounds (1 = no refinement).
+    velocity, collision, collision_margin, segment_u, dt_min: see :class:`formulations.nlp.NlpConfig`.
+    target_accuracy / train_max_steps: the first training stops at this held-out accuracy near the A*
+    start or after this many steps (150 steps, about 0.6 s, then cheap refinement rounds, reached a
+    collision-free plan sooner than training longer up front); refine_steps: training steps per
+    refinement round. weights: the loss weights (Table I by default; the sensitivity study varies them).
+    focus: also train around the moving obstacles' poses near the A* route
+    (``geometry.moving_focus_poses``): the crossing car occupies a sliver of the (x, y, t) tube
+    around the route, which samples around the route alone rarely hit. focus_window_s: when a
+    solution collides, the refinement samples around its densified stretch within this many
+    seconds of the first collision. trust_xy (m), trust_t (s): each solve keeps every pose within
+    this box of the round's start point, because the field is only trained near it (without it
+    IPOPT left the trained region and diverged on the crossing scenario); a solution on the box edge
+    starts another round. warm_resolve: re-solve a round from the previous round's primal and
+    multipliers with IPOPT's warm-start options (one more solver instance), else from its primal only.
     """
 
-    activation: str = "relu"
+    activation: str = "tanh"
     hidden: tuple[int, ...] = (128, 128, 128)
     fourier_features: int = 16
+    fourier_time: bool = True
     field_form: str = "fast"
-    n_rounds: int = 5
+    n_rounds: int = 8
     velocity: str = "max_speed"
     collision: str = "penalty"
     collision_margin: float = 1.0
     segment_u: tuple[float, ...] = (0.5,)
     dt_min: float = 1e-2
     target_accuracy: float = 0.93
-    train_max_steps: int = 400
+    train_max_steps: int = 150
     refine_steps: int = 50
     focus_window_s: float = 2.0
     trust_xy: float = 8.0
     trust_t: float = 3.0
     replan_refine_steps: int = 20
+    focus: bool = True
+    warm_resolve: bool = True
+    weights: Weights = Weights()
 
     def __post_init__(self) -> None:
         if self.n_rounds < 1:
@@ -157,6 +169,7 @@ def _new_field(scenario, loop: OuterLoopConfig, seed: int) -> CollisionField:
         t_range=(0.0, float(scenario.horizon_hint())),
         dynamic=True,
         fourier_features=loop.fourier_features,
+        fourier_time=loop.fourier_time,
         seed=seed,
     )
 
@@ -176,7 +189,7 @@ def _build(
     cfg = nlp_config(loop)
     k = n_field_points(problem, cfg)
     fn = to_casadi(model, k, form=loop.field_form) if k else None
-    nlp = base.with_field(fn) if base is not None else build_nlp(problem, Weights(), fn, cfg)
+    nlp = base.with_field(fn) if base is not None else build_nlp(problem, loop.weights, fn, cfg)
     if prepare_fn is not None:
         prepare_fn(nlp, warm)
     return nlp
@@ -243,7 +256,8 @@ def run_nlp_outer_loop(
 
     t0 = time.perf_counter()
     model = _new_field(scenario, loop, seed)
-    trainer = FieldTrainer(model, label_function(scenario), TrainConfig(), seed)
+    focus = moving_focus_poses(scenario, initial.poses) if loop.focus else None
+    trainer = FieldTrainer(model, label_function(scenario), TrainConfig(), seed, focus=focus)
     trainer.train_to_accuracy(
         initial.poses, target_accuracy=loop.target_accuracy, max_steps=loop.train_max_steps
     )
@@ -253,7 +267,13 @@ def run_nlp_outer_loop(
     for r in range(loop.n_rounds):
         rounds = r + 1
         t0 = time.perf_counter()
-        base = _build(problem, model, loop, prepare_fn, warm is not None, base)
+        if base is not None and loop.field_form == "fast" and base.field_fn is not None:
+            # same NLP, same solver instances: only the field's weights change between rounds
+            refresh_casadi(base.field_fn, model)
+            if warm is not None and prepare_fn is not None:
+                prepare_fn(base, True)
+        else:
+            base = _build(problem, model, loop, prepare_fn, warm is not None, base)
         if z0 is None:
             z0 = base.pack(initial.poses)
         nlp = base.with_trust_region(z0, _trust_radius(base, loop))
@@ -299,7 +319,7 @@ def run_nlp_outer_loop(
             t0 = time.perf_counter()
             trainer.refine(_refine_target(res.poses, report, loop.focus_window_s), loop.refine_steps)
             timings["field_training"] += time.perf_counter() - t0
-            z0, warm = res.warm["x"], res.warm
+            z0, warm = res.warm["x"], (res.warm if loop.warm_resolve else None)
 
     res = best["res"]
     state = WarmState(
@@ -385,45 +405,66 @@ class WarmResolve:
     state: WarmState
 
 
-def resolve_warm(previous: Any, scenario, refine_steps: int | None = None) -> WarmResolve:
+def resolve_warm(
+    previous: Any, scenario, refine_steps: int | None = None, max_rounds: int = 3
+) -> WarmResolve:
     """Re-plan for ``scenario`` (the same map and ends, moved obstacles) from a previous plan.
 
     previous: a PlanResult / MethodOutput of an NLP method (its ``extra["warm_state"]``), or a WarmState.
-    The field is refined for a few steps on the new labels around the previous solution, re-exported,
-    and the NLP solved warm from the previous solution and multipliers. The returned state chains.
+    The field (a copy: the previous plan's torch model stays as it was) is refined for a few steps on
+    the new labels around the previous solution and loaded into the same NLP and IPOPT instance
+    (fast form, in place), and the NLP is solved warm from the previous solution and multipliers;
+    as in the outer loop, a collision starts another round, at most ``max_rounds``. The returned
+    state chains. Timings in seconds: field_training, build, solve, verification, total.
     """
     state = previous if isinstance(previous, WarmState) else getattr(previous, "extra", {}).get("warm_state")
     if state is None:
         raise ValueError("previous must be a WarmState or the result of an NLP method (extra['warm_state'])")
-    steps = state.loop.replan_refine_steps if refine_steps is None else int(refine_steps)
-    timings = {}
+    if max_rounds < 1:
+        raise ValueError(f"max_rounds must be at least 1, got {max_rounds}")
+    loop = state.loop
+    steps = loop.replan_refine_steps if refine_steps is None else int(refine_steps)
+    timings = {"field_training": 0.0, "build": 0.0, "solve": 0.0, "verification": 0.0}
     t0 = time.perf_counter()
-    trainer = copy.deepcopy(state.trainer)  # the previous plan's field stays as it was
+    trainer = copy.deepcopy(state.trainer)
     trainer.label_fn = label_function(scenario)
-    if steps > 0:
-        trainer.refine(state.poses, steps)
-    timings["field_training"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    nlp = _build(
-        state.problem, trainer.model, state.loop, state.prepare_fn, state.warm is not None, state.nlp
-    )
-    z0 = nlp.pack(state.poses)
-    nlp = nlp.with_trust_region(z0, _trust_radius(nlp, state.loop))
-    timings["build"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = state.solve_fn(nlp, z0, state.warm)
-    timings["solve"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    report = check_trajectory(scenario, res.poses)
-    timings["verification"] = time.perf_counter() - t0
+    if loop.focus:
+        trainer.focus = moving_focus_poses(scenario, state.poses)
+    timings["field_training"] += time.perf_counter() - t0
+    base, poses, warm, target = state.nlp, state.poses, state.warm, state.poses
+    iterations = 0
+    for _ in range(max_rounds):
+        t0 = time.perf_counter()
+        if steps > 0:
+            trainer.refine(target, steps)
+        timings["field_training"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if base is not None and loop.field_form == "fast" and base.field_fn is not None:
+            refresh_casadi(base.field_fn, trainer.model)
+        else:
+            base = _build(state.problem, trainer.model, loop, state.prepare_fn, warm is not None, base)
+        z0 = base.pack(poses)
+        nlp = base.with_trust_region(z0, _trust_radius(base, loop))
+        timings["build"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = state.solve_fn(nlp, z0, warm)
+        timings["solve"] += time.perf_counter() - t0
+        iterations += res.iterations
+        t0 = time.perf_counter()
+        report = check_trajectory(scenario, res.poses)
+        timings["verification"] += time.perf_counter() - t0
+        if res.status.converged and report.collision_free:
+            break
+        poses, warm = res.poses, res.warm
+        target = _refine_target(res.poses, report, loop.focus_window_s)
     timings["total"] = sum(timings.values())
     new_state = dataclasses.replace(
-        state, model=trainer.model, trainer=trainer, poses=res.poses, warm=res.warm, nlp=nlp
+        state, model=trainer.model, trainer=trainer, poses=res.poses, warm=res.warm, nlp=base
     )
     return WarmResolve(
         trajectory=Trajectory.from_poses(res.poses),
         status=res.status,
-        iterations=res.iterations,
+        iterations=iterations,
         collision_free=bool(report.collision_free),
         timings=timings,
         result=res,

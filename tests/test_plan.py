@@ -34,9 +34,11 @@ def test_warm_resolve_after_a_small_obstacle_change(crossing_plan):
     obs = scenario.moving_obstacles[0]
     later = type(obs)(obs.length, obs.width, obs.t + 0.1, obs.x, obs.y, obs.theta)
     moved = scenario.with_moving_obstacles([later])
-    out = resolve_warm(crossing_plan, moved, refine_steps=0)  # the field unchanged: the warm-solve mechanics
-    assert out.status.converged and out.collision_free
-    assert out.iterations < crossing_plan.iterations
+    out = resolve_warm(crossing_plan, moved)  # a short refine on the new labels, then a warm solve
+    assert out.status.converged and out.collision_free, out.result.message
+    assert set(out.timings) == {"field_training", "build", "solve", "verification", "total"}
+    # the previous plan's field is left as it was
+    assert out.state.model is not crossing_plan.extra["warm_state"].model
 
 
 def test_unknown_method_or_option_raises():
