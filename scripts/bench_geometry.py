@@ -24,11 +24,23 @@ def _poses(sc, k: int, seed: int = 0) -> np.ndarray:
     xmin, ymin, xmax, ymax = sc.bounds
     init = astar_trajectory(sc)
     n_uni, n_route = k // 4, k - k // 4
-    uni = np.column_stack([rng.uniform(xmin, xmax, n_uni), rng.uniform(ymin, ymax, n_uni),
-                           rng.uniform(-math.pi, math.pi, n_uni), rng.uniform(0, init.duration, n_uni)])
+    uni = np.column_stack(
+        [
+            rng.uniform(xmin, xmax, n_uni),
+            rng.uniform(ymin, ymax, n_uni),
+            rng.uniform(-math.pi, math.pi, n_uni),
+            rng.uniform(0, init.duration, n_uni),
+        ]
+    )
     base = init.at(rng.uniform(0, init.duration, n_route))
-    route = base + np.column_stack([rng.normal(0, 1.5, n_route), rng.normal(0, 1.5, n_route),
-                                    rng.normal(0, 0.3, n_route), np.zeros(n_route)])
+    route = base + np.column_stack(
+        [
+            rng.normal(0, 1.5, n_route),
+            rng.normal(0, 1.5, n_route),
+            rng.normal(0, 0.3, n_route),
+            np.zeros(n_route),
+        ]
+    )
     return np.concatenate([uni, route])
 
 
@@ -48,8 +60,10 @@ def main() -> None:
             t0 = time.perf_counter()
             hits = collision_mask(sc, p)
             rates.append(args.poses / (time.perf_counter() - t0))
-        print(f"{name:10s} {np.median(rates):12,.0f} poses/s  (grid build {build:.3f} s, "
-              f"{hits.mean():.0%} colliding)")
+        print(
+            f"{name:10s} {np.median(rates):12,.0f} poses/s  (grid build {build:.3f} s, "
+            f"{hits.mean():.0%} colliding)"
+        )
 
 
 if __name__ == "__main__":
