@@ -361,7 +361,7 @@ def _convert(
     circle_sides: int = 16,
     ego: Mapping[str, float] | None = None,
 ) -> dict:
-    """The Scenario JSON dict and the CommonRoad ids of its moving obstacles (see commonroad_to_dict)."""
+    """The Scenario JSON dict and what the conversion drops (see ``load_commonroad_with_info``)."""
     if obstacle_end not in OBSTACLE_END:
         raise ValueError(f"obstacle_end must be one of {sorted(OBSTACLE_END)}, got {obstacle_end!r}")
     if not margin >= 0.0:
@@ -438,7 +438,23 @@ def _convert(
     }
     if drivable:
         d["drivable"] = [_ring(p) for p in drivable]
-    return d, ids
+    info = {
+        "scenario_id": str(scenario.scenario_id),
+        "planning_problem_id": problem.planning_problem_id,
+        "dt": float(scenario.dt),
+        "initial_time_step": k0,
+        "obstacle_ids": ids,
+        "lanelets": [
+            {
+                "id": ln.lanelet_id,
+                "left": np.asarray(ln.left_vertices),
+                "right": np.asarray(ln.right_vertices),
+            }
+            for ln in network.lanelets
+        ],
+        "goal_region": problem.goal,
+    }
+    return d, info
 
 
 def commonroad_to_dict(
@@ -478,7 +494,64 @@ def load_commonroad(
     of the data; the ValueError says so and names the CommonRoad obstacle ids in the order of
     ``Scenario.moving_obstacles``.
     """
-    d, ids = _convert(path, planning_problem_id, obstacle_end, margin, merge_tolerance, circle_sides, ego)
+    scenario, _ = load_commonroad_with_info(
+        path, planning_problem_id, obstacle_end, margin, merge_tolerance, circle_sides, ego
+    )
+    return scenario
+
+
+def load_commonroad_with_info(
+    path,
+    planning_problem_id: int | None = None,
+    obstacle_end: str = "vanish",
+    margin: float = 5.0,
+    merge_tolerance: float = 0.05,
+    circle_sides: int = 16,
+    ego: Mapping[str, float] | None = None,
+) -> tuple[Scenario, dict]:
+    """``load_commonroad`` plus what the Scenario does not carry, for reports and figures.
+
+    The dict: ``scenario_id`` (str), ``planning_problem_id``, ``dt`` (s per CommonRoad time step),
+    ``initial_time_step`` (the step at plan time 0), ``obstacle_ids`` (CommonRoad id of each
+    ``Scenario.moving_obstacles[i]``), ``lanelets`` (dicts with ``id`` and ``left`` / ``right`` bound
+    arrays (n, 2), m) and ``goal_region`` (the commonroad-io GoalRegion, see ``goal_reached_time``).
+    """
+    d, info = _convert(path, planning_problem_id, obstacle_end, margin, merge_tolerance, circle_sides, ego)
+    return _validated(d, info, path), info
+
+
+def goal_reached_time(info: Mapping, trajectory) -> float | None:
+    """Plan time (s) of the first CommonRoad time step at which ``trajectory`` is in the goal region.
+
+    info: the dict of ``load_commonroad_with_info``. The trajectory is sampled at the scenario's time
+    steps and each sample (position, heading, speed in m/s from a central difference, time step) is
+    judged by commonroad-io's own ``GoalRegion.is_reached`` (goal shape, time-step interval and, when
+    the goal has them, orientation and velocity intervals). None: no time step reaches the goal. Our
+    planners leave the arrival time free, so a plan can end at the goal pose and still miss the
+    CommonRoad goal's time window.
+    """
+    from commonroad.scenario.state import CustomState
+
+    dt, k0 = float(info["dt"]), int(info["initial_time_step"])
+    t = np.arange(0.0, trajectory.duration + 1e-9, dt)
+    poses = trajectory.at(t)
+    h = 0.5 * dt
+    ahead = trajectory.at(np.minimum(t + h, trajectory.duration))
+    behind = trajectory.at(np.maximum(t - h, 0.0))
+    span = np.maximum(ahead[:, 3] - behind[:, 3], 1e-9)
+    speed = np.hypot(ahead[:, 0] - behind[:, 0], ahead[:, 1] - behind[:, 1]) / span
+    for i, (p, v) in enumerate(zip(poses, speed, strict=True)):
+        state = CustomState(
+            time_step=k0 + i, position=p[:2].copy(), orientation=float(p[2]), velocity=float(v)
+        )
+        if info["goal_region"].is_reached(state):
+            return float(t[i])
+    return None
+
+
+def _validated(d: dict, info: dict, path) -> Scenario:
+    """``Scenario.from_dict(d)``; a start in collision names the CommonRoad obstacle ids."""
+    ids = info["obstacle_ids"]
     try:
         return Scenario.from_dict(d)
     except ValueError as err:

@@ -4,8 +4,10 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("commonroad")
+torch.set_num_threads(1)
 
 from commonroad.common.file_writer import CommonRoadFileWriter, FileFormat, OverwriteExistingFile  # noqa: E402
 from commonroad.common.util import AngleInterval, Interval  # noqa: E402
@@ -28,11 +30,15 @@ from dnfomp_nlp.astar import astar_trajectory  # noqa: E402
 from dnfomp_nlp.commonroad import (  # noqa: E402
     VANISH_DT,
     commonroad_to_dict,
+    goal_reached_time,
     hole_free_pieces,
     load_commonroad,
+    load_commonroad_with_info,
 )
 from dnfomp_nlp.geometry import check_trajectory, collision_mask  # noqa: E402
+from dnfomp_nlp.plan import plan  # noqa: E402
 from dnfomp_nlp.scenario import Scenario, load_scenario  # noqa: E402
+from dnfomp_nlp.trajectory import Trajectory  # noqa: E402
 
 DT = 0.1
 ROAD_LENGTH = 100.0
@@ -272,3 +278,38 @@ def test_astar_initial_path_on_the_converted_road(road):
     assert traj.poses[-1, :2] == pytest.approx([sc.goal.x, sc.goal.y])
     # the road is straight: the path stays on it and is hardly longer than the straight line (70.1 m)
     assert 70.0 < traj.length < 75.0
+
+
+def test_goal_reached_time_uses_the_commonroad_goal_region(tmp_path):
+    # goal: rectangle x in [75, 85], y in [2, 5], heading in [0.1, 0.3], time steps 10..100 (1 s..10 s)
+    _, info = load_commonroad_with_info(write_road(tmp_path))
+    x, y = np.linspace(10.0, 80.0, 71), np.linspace(0.0, 3.5, 71)
+
+    def drive(theta: float, duration: float) -> Trajectory:
+        return Trajectory(x, y, np.full_like(x, theta), np.linspace(0.0, duration, 71))
+
+    # x = 75 m is reached at 65/70 of the duration; the first 0.1 s time step inside the rectangle
+    assert goal_reached_time(info, drive(0.2, 7.0)) == pytest.approx(6.5, abs=0.1 + 1e-9)
+    assert goal_reached_time(info, drive(0.05, 7.0)) is None  # heading outside [0.1, 0.3]
+    assert goal_reached_time(info, drive(0.2, 20.0)) is None  # arrives at 18.6 s, after step 100
+
+
+def test_plan_ipopt_end_to_end_avoids_the_recorded_car(tmp_path):
+    # the ego (20 m/s) starts 20 m behind the recorded car (10 m/s) in its own lane: the A* start,
+    # timed at the desired speed, runs into the car at t = 1.54 s, before its recording ends (2 s)
+    sc, info = load_commonroad_with_info(write_road(tmp_path, v0=20.0, obs_x0=30.0, obs_y=0.0))
+    assert info["obstacle_ids"] == [42]
+    result = plan(sc, method="ipopt", seed=0)
+    start_check = check_trajectory(sc, result.initial)
+    assert not start_check.collision_free and start_check.first_collision["what"] == "moving:0"
+    assert 1.0 < start_check.first_collision["t"] < 2.0
+    assert result.success and result.status == "solved"
+    # the planner's verdict is re-derived here from the exact geometry, more finely densified
+    report = check_trajectory(sc, result.trajectory, max_ds=0.05, max_dt=0.01)
+    assert report.collision_free and report.min_clearance_moving > 0.0
+    assert report.min_clearance_static > 0.0  # the circle in lane 2 and the road edges
+    end = result.trajectory.poses[-1, :3]
+    assert end == pytest.approx([sc.goal.x, sc.goal.y, sc.goal.theta], abs=1e-6)
+    assert result.metrics["max_curvature"] <= sc.ego.max_curvature * 1.05
+    # and the plan satisfies the CommonRoad goal itself (shape, heading interval, time window)
+    assert goal_reached_time(info, result.trajectory) is not None
