@@ -138,6 +138,10 @@ def _solver(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[ca.Function, _Re
     key = ("ipopt", config, warm)
     if key not in nlp.cache:
         opts: dict[str, Any] = {"ipopt": ipopt_options(config, warm), "print_time": False}
+        if config.hessian == "exact" and nlp.hess_lag_fn is not None:
+            # our own Hessian: the analytic part's SX Hessian plus J_P' H_field J_P; CasADi's generic
+            # one through the MX graph took ~5.7 ms a call (this ~2 ms) and 0.3 s to build
+            opts["hess_lag"] = nlp.hess_lag_fn
         rec = None
         if config.record_iterates:
             rec = _Recorder(nlp.nz, nlp.ng)

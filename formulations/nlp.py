@@ -107,6 +107,8 @@ class AnalyticPart:
         ca.Function
     )  # z -> (f, g, r, P): smooth objective, analytic constraints, LS residual, field points
     jac_r: ca.Function  # z -> dr/dz (sparse)
+    hess_lag: ca.Function  # (z, lam_f, lam_g) -> Hessian of lam_f f + lam_g' g of the analytic part
+    jac_p: ca.Function  # z -> d vec(P) / dz (sparse; P is piecewise linear in z, so this is its whole story)
     g_slices: dict[str, slice]
     lbg: np.ndarray
     ubg: np.ndarray
@@ -133,6 +135,7 @@ class Nlp:
     lbz: np.ndarray
     ubz: np.ndarray
     field_fn: Any = None
+    hess_lag_fn: Any = None  # (x, p, lam_f, lam_g) -> triu Hessian of the Lagrangian, for IPOPT's hess_lag
     cache: dict[str, Any] = field(default_factory=dict)  # per-NLP solver instances (formulations.ipopt)
 
     problem = property(lambda self: self.analytic.problem)
@@ -321,6 +324,8 @@ def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> Ana
     pts = _field_points(x, y, th, t, config) if k else ca.SX(4, 0)
     f_sx = _objective_terms(problem, weights, config, x, y, th, t)
     g_sx = ca.vertcat(*(b[1] for b in blocks))
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_sx.numel())
+    hess_sx = ca.hessian(lam_f * f_sx + ca.dot(lam_g, g_sx), zs)[0]
     slices, lbg, ubg, start = {}, [], [], 0
     m = problem.n_poses - 1
     for name, _, lo, hi in blocks:
@@ -336,6 +341,8 @@ def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> Ana
         nz=nz,
         functions=ca.Function("analytic", [zs], [f_sx, g_sx, r_sx, pts], ["z"], ["f", "g", "r", "P"]),
         jac_r=ca.Function("jac_r", [zs], [ca.jacobian(r_sx, zs)]),
+        hess_lag=ca.Function("hess_lag_analytic", [zs, lam_f, lam_g], [hess_sx]),
+        jac_p=ca.Function("jac_p", [zs], [ca.jacobian(ca.vec(pts), zs)]),
         g_slices=slices,
         lbg=np.concatenate(lbg),
         ubg=np.concatenate(ubg),
@@ -343,6 +350,23 @@ def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> Ana
         ubz=ubz,
         n_field_points=k,
     )
+
+
+def _field_hessian(field_fn: ca.Function, config: NlpConfig, weights: Weights, k: int) -> ca.Function:
+    """(P 4 x k, lam_f, lam_col k) -> d2 gamma / dvec(P)2, gamma the field's Lagrangian share (4k x 4k).
+
+    penalty: gamma = lam_f c sum softplus_beta(F(P)); constraint: gamma = lam_col' F(P). Built on its
+    own symbols so that the fast export's block-diagonal Hessian callback is all CasADi calls.
+    """
+    p = ca.MX.sym("P", 4, k)
+    lam_f, lam_c = ca.MX.sym("lam_f"), ca.MX.sym("lam_c", k if config.collision == "constraint" else 0)
+    logits = field_fn(p).T
+    if config.collision == "penalty":
+        c, beta = weights.col / k, weights.softplus_beta
+        gamma = lam_f * c * CASADI.sum(CASADI.softplus(logits, beta))
+    else:
+        gamma = ca.dot(lam_c, logits)
+    return ca.Function("field_hessian", [p, lam_f, lam_c], [ca.hessian(gamma, p)[0]])
 
 
 def build_nlp(
@@ -369,6 +393,10 @@ def build_nlp(
     jr = analytic.jac_r(z)
     h_gn = ca.mtimes(jr.T, jr)
     slices, lbg, ubg = dict(analytic.g_slices), [analytic.lbg], [analytic.ubg]
+    n_an = analytic.lbg.size
+    n_col = k if config.collision == "constraint" else 0
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_an + n_col)
+    hess = analytic.hess_lag(z, lam_f, lam_g[:n_an])
     if k:
         logits = field_fn(p_mx).T
         if config.collision == "penalty":
@@ -384,6 +412,11 @@ def build_nlp(
             slices["collision"] = slice(start, start + k)
             lbg.append(np.full(k, -np.inf))
             ubg.append(np.full(k, -float(config.collision_margin)))
+        # P is piecewise linear in z, so the field's share of the Lagrangian Hessian is
+        # J_P' (d2 gamma / dP2) J_P, with the block-diagonal d2/dP2 of the field export.
+        jp = analytic.jac_p(z)
+        h_field = _field_hessian(field_fn, config, weights, k)(p_mx, lam_f, lam_g[n_an:])
+        hess = hess + ca.mtimes(jp.T, ca.mtimes(h_field, jp))
     return Nlp(
         analytic=analytic,
         z=z,
@@ -394,6 +427,10 @@ def build_nlp(
         ubg=np.concatenate(ubg),
         g_slices=slices,
         field_fn=field_fn,
+        hess_lag_fn=ca.Function(
+            "hess_lag", [z, ca.MX(0, 1), lam_f, lam_g], [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"],
+            ["triu_hess_gamma_x_x"],
+        ),
         lbz=analytic.lbz.copy(),
         ubz=analytic.ubz.copy(),
     )

@@ -172,3 +172,20 @@ def test_bad_inputs_raise():
         build_nlp(PROBLEM, W, None, NlpConfig())
     with pytest.raises(ValueError, match="4 x"):
         build_nlp(PROBLEM, W, disc_field(5), NlpConfig())
+
+
+@pytest.mark.parametrize("collision", ["penalty", "constraint", "none"])
+@pytest.mark.parametrize("velocity", ["max_speed", "equality"])
+def test_hand_built_lagrangian_hessian_matches_casadi_ad(collision, velocity):
+    """The hess_lag handed to IPOPT equals CasADi's own Hessian of lam_f f + lam_g' g (upper triangle)."""
+    nlp = build(NlpConfig(collision=collision, velocity=velocity, segment_u=(0.3, 0.7)))
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp.ng)
+    lag = lam_f * nlp.f_expr + ca.dot(lam_g, nlp.g_expr)
+    reference = ca.Function("ref", [nlp.z, lam_f, lam_g], [ca.triu(ca.hessian(lag, nlp.z)[0])])
+    rng = np.random.default_rng(3)
+    for seed in range(3):
+        z = nlp.pack(wiggly_poses(seed))
+        lf, lg = rng.uniform(0.5, 2.0), rng.normal(size=nlp.ng)
+        ours = np.asarray(ca.densify(nlp.hess_lag_fn(z, ca.DM(0, 1), lf, lg)))
+        ref = np.asarray(ca.densify(reference(z, lf, lg)))
+        assert np.max(np.abs(ours - ref)) <= 1e-8 * max(1.0, np.max(np.abs(ref)))
