@@ -39,13 +39,17 @@ from formulations.status import Status
 class AdamPlannerConfig(AdamConfig):
     """AdamConfig plus the field and the weights.
 
-    activation: the field's (paper: relu); fourier_time: space-time Fourier features (off: the
-    paper's field; see field.CollisionField); training: the trainer settings (None: defaults);
-    weights: the loss weights (Table I by default; the sensitivity study varies them).
-    """
+    activation: the field's (paper: relu). fourier_features: Fourier features on (x, y) as the NFOMP
+    code has; 0, the default, is the paper's plain MLP (with 16 the online-trained field never
+    learned the crossing car: 0/3 seeds collision-free on crossing against 3/3 without).
+    fourier_time: space-time Fourier features (off: the paper's field; see field.CollisionField).
+    training: the trainer settings (None: defaults). weights: the loss weights (Table I by default;
+    the sensitivity study varies them).
+    """"""
 
     activation: str = "relu"
     training: TrainConfig | None = None
+    fourier_features: int = 0
     fourier_time: bool = False
     weights: Weights = Weights()
 
@@ -107,6 +111,7 @@ def make_field(scenario: Scenario, config: AdamPlannerConfig, seed: int) -> Coll
         bounds=tuple(scenario.bounds),
         t_range=(0.0, scenario.horizon_hint()),
         dynamic=config.dynamic,
+        fourier_features=config.fourier_features,
         fourier_time=config.fourier_time,
         seed=seed,
     )
