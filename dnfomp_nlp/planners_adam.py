@@ -45,7 +45,7 @@ class AdamPlannerConfig(AdamConfig):
     fourier_time: space-time Fourier features (off: the paper's field; see field.CollisionField).
     training: the trainer settings (None: defaults). weights: the loss weights (Table I by default;
     the sensitivity study varies them).
-    """"""
+    """
 
     activation: str = "relu"
     training: TrainConfig | None = None
