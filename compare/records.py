@@ -51,7 +51,7 @@ PACKAGES = ("numpy", "torch", "casadi", "osqp", "scipy", "shapely", "matplotlib"
 
 # ----------------------------------------------------------------------------- records
 def run_record(result: Any, scenario_name: str | None = None, cost: float | None = None) -> dict[str, Any]:
-    """The JSON record of one ``dnfomp_nlp.plan.PlanResult``.
+    """The JSON record of one ``dnfomp_nlp.planning.PlanResult``.
 
     Keys: scenario, method, seed, status, converged, collision_free, first_collision,
     min_clearance_static, min_clearance_moving (m), metrics, residuals, timings (s), iterations,

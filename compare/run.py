@@ -28,7 +28,7 @@ import torch
 
 from compare import figures, records, tables
 from dnfomp_nlp.astar import astar_trajectory
-from dnfomp_nlp.plan import make_config, plan, problem_from_scenario
+from dnfomp_nlp.planning import make_config, plan, problem_from_scenario
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario
 from dnfomp_nlp.scenarios import SCENARIOS, random_city

@@ -39,7 +39,7 @@ import torch  # noqa: E402
 from compare import figures, records, tables  # noqa: E402
 from compare.run import parse_methods, parse_seeds  # noqa: E402
 from dnfomp_nlp.astar import astar_trajectory  # noqa: E402
-from dnfomp_nlp.plan import make_config, plan, problem_from_scenario  # noqa: E402
+from dnfomp_nlp.planning import make_config, plan, problem_from_scenario  # noqa: E402
 from dnfomp_nlp.registry import METHODS  # noqa: E402
 from dnfomp_nlp.scenario import Scenario, load_scenario  # noqa: E402
 from dnfomp_nlp.scenarios import SCENARIOS  # noqa: E402

@@ -25,12 +25,12 @@ import numpy as np
 
 from dnfomp_nlp.geometry import check_trajectory, label_function
 from dnfomp_nlp.registry import MethodOutput, register_method
-from dnfomp_nlp.scenario import MovingObstacle, Scenario
+from dnfomp_nlp.scenario import MovingObstacle, Scenario, problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory
 from field import CollisionField
 from field.training import FieldTrainer, TrainConfig
 from formulations.adam import AdamConfig, solve
-from formulations.problem import Problem, Weights, trajectory_cost
+from formulations.problem import Weights, trajectory_cost
 from formulations.result import SolveResult
 from formulations.status import Status
 
@@ -91,19 +91,6 @@ class ReplanConfig(AdamPlannerConfig):
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
 
 
-def problem_for(scenario: Scenario, n_poses: int, start: tuple[float, float, float] | None = None) -> Problem:
-    """The solver-facing problem of ``scenario``, optionally from another start pose (x, y, theta)."""
-    s, g = scenario.start, scenario.goal
-    return Problem(
-        start=start if start is not None else (s.x, s.y, s.theta),
-        goal=(g.x, g.y, g.theta),
-        desired_speed=scenario.ego.desired_speed,
-        max_curvature=scenario.ego.max_curvature,
-        bounds=tuple(scenario.bounds),
-        n_poses=n_poses,
-    )
-
-
 def make_field(scenario: Scenario, config: AdamPlannerConfig, seed: int) -> CollisionField:
     """The paper's field for ``scenario``: normalised by its bounds and time horizon."""
     return CollisionField(
@@ -161,7 +148,7 @@ def _run_single(
     seen = scenario if include_moving else scenario.without_moving_obstacles()
     trainer = make_trainer(model, seen, include_moving, config, seed)
     res = solve(
-        problem_for(scenario, initial.n),
+        problem_from_scenario(scenario, initial.n),
         initial.poses,
         trainer,
         make_checker(seen, include_moving),
@@ -234,7 +221,7 @@ def run_replan(scenario: Scenario, initial: Trajectory, seed: int, config: Repla
         )
         trainer = make_trainer(model, snapshot, True, config, seed + k)
         res = solve(
-            problem_for(scenario, n, start),
+            problem_from_scenario(scenario, n, start),
             warm.poses,
             trainer,
             make_checker(snapshot, True),
@@ -288,7 +275,7 @@ def run_replan(scenario: Scenario, initial: Trajectory, seed: int, config: Repla
         trajectory=traj,
         status=status,
         iterations=iterations,
-        objective=trajectory_cost(traj.poses, problem_for(scenario, traj.n)),
+        objective=trajectory_cost(traj.poses, problem_from_scenario(scenario, traj.n)),
         timings=timings,
         trace=trace,
         rounds=len(replans),

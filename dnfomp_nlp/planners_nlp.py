@@ -27,6 +27,7 @@ import numpy as np
 
 from dnfomp_nlp.geometry import check_trajectory, label_function, moving_focus_poses
 from dnfomp_nlp.registry import MethodOutput, register_method
+from dnfomp_nlp.scenario import problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory
 from field.export import refresh_casadi, to_casadi
 from field.model import CollisionField
@@ -128,19 +129,6 @@ def nlp_config(loop: OuterLoopConfig) -> NlpConfig:
         collision_margin=loop.collision_margin,
         segment_u=tuple(loop.segment_u),
         dt_min=loop.dt_min,
-    )
-
-
-def problem_of(scenario, n_poses: int) -> Problem:
-    """The solver-facing Problem of a scenario (plain numbers)."""
-    s, g = scenario.start, scenario.goal
-    return Problem(
-        start=(s.x, s.y, s.theta),
-        goal=(g.x, g.y, g.theta),
-        desired_speed=scenario.ego.desired_speed,
-        max_curvature=scenario.ego.max_curvature,
-        bounds=tuple(scenario.bounds),
-        n_poses=n_poses,
     )
 
 
@@ -252,7 +240,7 @@ def run_nlp_outer_loop(
     loop = loop_settings(config)
     t_start = time.perf_counter()
     timings = {"field_training": 0.0, "build": 0.0, "solve": 0.0, "check": 0.0}
-    problem = problem_of(scenario, initial.n)
+    problem = problem_from_scenario(scenario, initial.n)
 
     t0 = time.perf_counter()
     model = _new_field(scenario, loop, seed)

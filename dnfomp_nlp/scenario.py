@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from dnfomp_nlp.trajectory import wrap_angle
+from formulations.problem import Problem
 
 
 def _finite(name: str, value) -> float:
@@ -371,3 +372,21 @@ def save_scenario(scenario: Scenario, path) -> Path:
     path = Path(path)
     path.write_text(json.dumps(scenario.to_dict(), indent=1))
     return path
+
+
+def problem_from_scenario(
+    scenario: Scenario, n_poses: int = 100, start: tuple[float, float, float] | None = None
+) -> Problem:
+    """The solver-facing problem (plain numbers) of ``scenario``, optionally from another start pose.
+
+    start: (x m, y m, theta rad) to plan from instead of the scenario's start (continuous replanning).
+    """
+    s, g = scenario.start, scenario.goal
+    return Problem(
+        start=start if start is not None else (s.x, s.y, s.theta),
+        goal=(g.x, g.y, g.theta),
+        desired_speed=scenario.ego.desired_speed,
+        max_curvature=scenario.ego.max_curvature,
+        bounds=tuple(scenario.bounds),
+        n_poses=n_poses,
+    )

@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from dnfomp_nlp.plan import plan
+from dnfomp_nlp.planning import plan
 from dnfomp_nlp.scenarios import SCENARIOS
 
 HEADER = (

@@ -29,8 +29,8 @@ from pathlib import Path
 import torch
 
 from dnfomp_nlp.astar import astar_trajectory
-from dnfomp_nlp.plan import plan, problem_from_scenario
 from dnfomp_nlp.planners_nlp import resolve_warm
+from dnfomp_nlp.planning import plan, problem_from_scenario
 from dnfomp_nlp.scenario import load_scenario
 from formulations.problem import trajectory_cost
 

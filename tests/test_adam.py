@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from dnfomp_nlp.geometry import check_trajectory, label_function
-from dnfomp_nlp.plan import make_config
 from dnfomp_nlp.planners_adam import (
     AdamPlannerConfig,
     NfompConfig,
@@ -20,6 +19,7 @@ from dnfomp_nlp.planners_adam import (
     run_adam,
     run_nfomp,
 )
+from dnfomp_nlp.planning import make_config
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import EgoSpec, Scenario, StartGoalPose, load_scenario
 from field import CollisionField

@@ -36,7 +36,7 @@ from dnfomp_nlp.commonroad import (  # noqa: E402
     load_commonroad_with_info,
 )
 from dnfomp_nlp.geometry import check_trajectory, collision_mask  # noqa: E402
-from dnfomp_nlp.plan import plan  # noqa: E402
+from dnfomp_nlp.planning import plan  # noqa: E402
 from dnfomp_nlp.scenario import Scenario, load_scenario  # noqa: E402
 from dnfomp_nlp.trajectory import Trajectory  # noqa: E402
 

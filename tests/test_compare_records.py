@@ -11,7 +11,7 @@ import torch
 
 from compare import records, tables
 from compare.run import Job, Settings, parse_seeds, run_job
-from dnfomp_nlp.plan import plan
+from dnfomp_nlp.planning import plan
 from dnfomp_nlp.scenario import Scenario
 
 torch.set_num_threads(1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-import dnfomp_nlp.plan as plan_module
+import dnfomp_nlp.planning as plan_module
 from dnfomp_nlp.planners_nlp import resolve_warm
 
 torch.set_num_threads(1)

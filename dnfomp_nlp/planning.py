@@ -17,22 +17,9 @@ from dnfomp_nlp.astar import astar_trajectory
 from dnfomp_nlp.geometry import CollisionReport, check_trajectory
 from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
-from dnfomp_nlp.scenario import Scenario, load_scenario
+from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory
-from formulations.problem import Problem, replace_checked, residuals
-
-
-def problem_from_scenario(scenario: Scenario, n_poses: int = 100) -> Problem:
-    """The solver-facing problem (plain numbers) of a scenario."""
-    s, g = scenario.start, scenario.goal
-    return Problem(
-        start=(s.x, s.y, s.theta),
-        goal=(g.x, g.y, g.theta),
-        desired_speed=scenario.ego.desired_speed,
-        max_curvature=scenario.ego.max_curvature,
-        bounds=tuple(scenario.bounds),
-        n_poses=n_poses,
-    )
+from formulations.problem import replace_checked, residuals
 
 
 @dataclass
