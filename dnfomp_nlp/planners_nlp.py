@@ -372,8 +372,8 @@ def ipopt_solver(config: IpoptPlanConfig) -> tuple[SolveFn, PrepareFn]:
 @register_method(
     "ipopt",
     IpoptPlanConfig,
-    "DNFOMP as an NLP: IPOPT (MUMPS, exact Hessian) with the neural-field "
-    "constraint, field refined around each solution",
+    "DNFOMP as an NLP: IPOPT (MUMPS, exact Hessian), non-holonomic and speed constraints with IPOPT's "
+    "multipliers, neural-field collision penalty (or constraint), field refined around each solution",
 )
 def run_ipopt(scenario, initial: Trajectory, seed: int, config: IpoptPlanConfig) -> MethodOutput:
     solve_fn, prepare_fn = ipopt_solver(config)
