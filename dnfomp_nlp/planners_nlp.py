@@ -59,6 +59,8 @@ class OuterLoopConfig:
     start or after this many steps (150 steps, about 0.6 s, then cheap refinement rounds, reached a
     collision-free plan sooner than training longer up front); refine_steps: training steps per
     refinement round. weights: the loss weights (Table I by default; the sensitivity study varies them).
+    time_budget_s: no new round starts once the plan has run this long (s); the best round so far is
+    returned with its status, so a slow solver fails in bounded time instead of running on.
     focus: also train around the moving obstacles' poses near the A* route
     (``geometry.moving_focus_poses``): the crossing car occupies a sliver of the (x, y, t) tube
     around the route, which samples around the route alone rarely hit. focus_window_s: when a
@@ -91,6 +93,7 @@ class OuterLoopConfig:
     focus: bool = True
     warm_resolve: bool = True
     weights: Weights = Weights()
+    time_budget_s: float = 30.0
 
     def __post_init__(self) -> None:
         if self.n_rounds < 1:
@@ -301,7 +304,7 @@ def run_nlp_outer_loop(
         )
         if _better(best, entry):
             best = entry
-        if valid:
+        if valid or time.perf_counter() - t_start > loop.time_budget_s:
             break
         if r + 1 < loop.n_rounds:
             t0 = time.perf_counter()

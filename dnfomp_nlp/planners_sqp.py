@@ -28,7 +28,7 @@ class SqpPlanConfig(OuterLoopConfig):
     """
 
     max_iter: int = 200
-    max_seconds: float = 30.0
+    max_seconds: float = 10.0
     hessian: str = "gauss_newton"
     tol_stationarity: float = 1e-6
     tol_primal: float = 1e-8
