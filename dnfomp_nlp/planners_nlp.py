@@ -54,7 +54,8 @@ class OuterLoopConfig:
     field.CollisionField; off in the Adam baseline, which keeps the paper's field). field_form: "fast"
     (refreshed in place between rounds, so one NLP and one IPOPT instance serve every round) or
     "plain" (re-exported and rebuilt each round). n_rounds: maximum solve rounds (1 = no refinement).
-    velocity, collision, collision_margin, segment_u, dt_min: see :class:`formulations.nlp.NlpConfig`.
+    velocity, collision, collision_margin, segment_u, dt_min, accel_limit: see
+    :class:`formulations.nlp.NlpConfig`.
     target_accuracy / train_max_steps: the first training stops at this held-out accuracy near the A*
     start or after this many steps (150 steps, about 0.6 s, then cheap refinement rounds, reached a
     collision-free plan sooner than training longer up front); refine_steps: training steps per
@@ -83,6 +84,7 @@ class OuterLoopConfig:
     collision_margin: float = 1.0
     segment_u: tuple[float, ...] = (0.5,)
     dt_min: float = 1e-2
+    accel_limit: float | None = 3.0
     target_accuracy: float = 0.93
     train_max_steps: int = 150
     refine_steps: int = 50
@@ -132,6 +134,7 @@ def nlp_config(loop: OuterLoopConfig) -> NlpConfig:
         collision_margin=loop.collision_margin,
         segment_u=tuple(loop.segment_u),
         dt_min=loop.dt_min,
+        accel_limit=loop.accel_limit,
     )
 
 

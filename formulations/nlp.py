@@ -11,7 +11,8 @@ Contract (stable; ``formulations.ipopt`` and ``formulations.sqp_osqp`` code agai
     nlp.jac_g(z) -> ng x nz        # sparse
     nlp.hess_gn(z) -> nz x nz      # sparse, PSD Gauss-Newton Hessian of f (lower+upper stored)
     nlp.lbz, nlp.ubz (nz,), nlp.lbg, nlp.ubg (ng,)   # numpy float64, +-inf where unbounded
-    nlp.g_slices: {"nonholonomic", "velocity", "curvature", "forward", "dt", ["collision"]} -> slice
+    nlp.g_slices: {"nonholonomic", "velocity", "curvature", "forward", "dt", ["acceleration"],
+                   ["collision"]} -> slice
 
 Variables ``z``: the interior poses, pose-major ``[x_1, y_1, theta_1, t_1, ..., x_{N-2}, ..., t_{N-2}]``,
 then the free goal time ``T`` (so ``nz = 4 (N - 2) + 1``). The start pose, ``t_0 = 0`` and the goal pose
@@ -35,6 +36,8 @@ Constraints (blocks of ``g`` in this order, each one entry per segment unless sa
 - ``curvature``: the chord condition ``curvature_margin >= 0`` (turning radius at least 1/kappa_max).
 - ``forward``: forward progress along the mean heading ``>= 0`` (no reversing, no cusps).
 - ``dt``: ``t_{i+1} - t_i >= dt_min``.
+- ``acceleration`` (unless ``accel_limit`` is None): ``|dv/dt| <= accel_limit`` between consecutive
+  segments (N - 2 entries).
 - ``collision`` (constraint mode only): the field's logit ``F <= -collision_margin`` at every interior
   pose and at the points at fractions ``segment_u`` along every segment (``n_field_points`` of them,
   the ``k`` to pass to ``field.to_casadi``).
@@ -70,6 +73,10 @@ class NlpConfig:
     collision_margin: logit units below the decision boundary (1.0 is a collision probability of 0.27).
     segment_u: fractions along each segment where the field is also evaluated (0 < u < 1).
     dt_min: smallest time step, s. angle_in_norm: dtheta inside the paper's velocity residual.
+    accel_limit: bound on |dv/dt| between consecutive segments (m/s^2; None: no bound, as the paper).
+    Our addition: without it a plan may brake from 40 km/h within one segment for the crossing car,
+    which no car can follow (driven plans braked at up to 9 m/s^2); 3 m/s^2 keeps plans in the
+    paper's comfort + normal band (below 3.5 m/s^2).
     """
 
     velocity: str = "max_speed"
@@ -78,6 +85,7 @@ class NlpConfig:
     segment_u: tuple[float, ...] = (0.5,)
     dt_min: float = 1e-2
     angle_in_norm: bool = True
+    accel_limit: float | None = 3.0
 
     def __post_init__(self) -> None:
         if self.velocity not in VELOCITY_MODES:
@@ -88,6 +96,8 @@ class NlpConfig:
             raise ValueError(f"segment_u must be fractions strictly between 0 and 1, got {self.segment_u}")
         if not self.dt_min > 0:
             raise ValueError(f"dt_min must be a positive number of seconds, got {self.dt_min}")
+        if self.accel_limit is not None and not self.accel_limit > 0:
+            raise ValueError(f"accel_limit must be a positive number of m/s^2 or None, got {self.accel_limit}")
 
 
 @dataclass(frozen=True)
@@ -288,7 +298,12 @@ def _constraint_blocks(
         ("curvature", terms.curvature_margin(CASADI, x, y, th, problem.max_curvature), 0.0, np.inf),
         ("forward", terms.forward_progress(CASADI, x, y, th), 0.0, np.inf),
         ("dt", terms.diff(t), config.dt_min, np.inf),
-    ]
+    ] + (
+        []
+        if config.accel_limit is None
+        else [("acceleration", terms.longitudinal_acceleration(CASADI, x, y, t), -config.accel_limit,
+               config.accel_limit)]
+    )
 
 
 def _variable_bounds(problem: Problem, config: NlpConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -327,8 +342,8 @@ def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> Ana
     lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_sx.numel())
     hess_sx = ca.hessian(lam_f * f_sx + ca.dot(lam_g, g_sx), zs)[0]
     slices, lbg, ubg, start = {}, [], [], 0
-    m = problem.n_poses - 1
-    for name, _, lo, hi in blocks:
+    for name, expr, lo, hi in blocks:
+        m = int(expr.numel())
         slices[name] = slice(start, start + m)
         lbg.append(np.full(m, lo))
         ubg.append(np.full(m, hi))

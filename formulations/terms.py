@@ -83,6 +83,17 @@ def speed_margin(ops: Ops, x: Vec, y: Vec, t: Vec, max_speed: float) -> Vec:
     return max_speed * diff(t) - step_length(ops, x, y)
 
 
+def segment_speed(ops: Ops, x: Vec, y: Vec, t: Vec) -> Vec:
+    """|dp_i| / dt_i (m/s), the mean speed of each segment."""
+    return step_length(ops, x, y) / diff(t)
+
+
+def longitudinal_acceleration(ops: Ops, x: Vec, y: Vec, t: Vec) -> Vec:
+    """(v_{i+1} - v_i) / ((dt_i + dt_{i+1}) / 2) (m/s^2) between consecutive segments, shape (N - 2,)."""
+    dt = diff(t)
+    return diff(segment_speed(ops, x, y, t)) / ((dt[1:] + dt[:-1]) / 2)
+
+
 def curvature_margin(ops: Ops, x: Vec, y: Vec, theta: Vec, max_curvature: float) -> Vec:
     """(dx^2 + dy^2)/4 - R^2 sin^2(dtheta/2) (m^2), R = 1/max_curvature; >= 0 within the steering limit.
 

@@ -90,6 +90,7 @@ def test_objective_and_constraints_equal_the_numpy_terms(velocity):
         "curvature": terms.curvature_margin(NUMPY, x, y, th, PROBLEM.max_curvature),
         "forward": terms.forward_progress(NUMPY, x, y, th),
         "dt": np.diff(t),
+        "acceleration": terms.longitudinal_acceleration(NUMPY, x, y, t),
         "collision": disc_numpy(np.vstack([p[1:-1]] + [numpy_segment_points(p, u) for u in (0.3, 0.7)])),
     }
     assert set(nlp.g_slices) == set(expected)
@@ -129,7 +130,8 @@ def test_penalty_mode_adds_the_collision_term():
 
 
 def test_sparsity_is_local():
-    """Every constraint touches at most two neighbouring poses (+ the goal time); the GN Hessian is banded."""
+    """A constraint touches at most two neighbouring poses (the acceleration block three) and the goal
+    time; the GN Hessian is banded."""
     nlp = build(NlpConfig())
     z = nlp.pack(wiggly_poses(3))
     jac = nlp.jac_g(z).sparsity()
@@ -137,9 +139,10 @@ def test_sparsity_is_local():
     assert max(len(jac.get_col()[jac.colind()[c] : jac.colind()[c + 1]]) for c in range(nlp.nz)) < 20
     rows, cols = np.array(jac.get_triplet())
     pose = np.minimum(cols // 4, N - 3)
+    acc = nlp.g_slices["acceleration"]
     for r in np.unique(rows):
         span = pose[rows == r]
-        assert span.max() - span.min() <= 1
+        assert span.max() - span.min() <= (2 if acc.start <= r < acc.stop else 1)
     h = np.asarray(ca.DM(nlp.hess_gn(z)).full())
     np.testing.assert_allclose(h, h.T, atol=1e-9)
     assert np.linalg.eigvalsh(h).min() > -1e-8 * np.abs(h).max()
@@ -189,3 +192,19 @@ def test_hand_built_lagrangian_hessian_matches_casadi_ad(collision, velocity):
         ours = np.asarray(ca.densify(nlp.hess_lag_fn(z, ca.DM(0, 1), lf, lg)))
         ref = np.asarray(ca.densify(reference(z, lf, lg)))
         assert np.max(np.abs(ours - ref)) <= 1e-8 * max(1.0, np.max(np.abs(ref)))
+
+
+def test_acceleration_block_bounds_and_known_value():
+    """A straight line whose second half is driven at twice the speed: one jump of dv / mean dt."""
+    nlp = build(NlpConfig(collision="none", accel_limit=2.5))
+    sl = nlp.g_slices["acceleration"]
+    assert np.all(nlp.lbg[sl] == -2.5) and np.all(nlp.ubg[sl] == 2.5) and sl.stop - sl.start == N - 2
+    x = np.linspace(0.0, 40.0, N)
+    dt = np.where(np.arange(N - 1) < (N - 1) // 2, 0.4, 0.2)
+    t = np.r_[0.0, np.cumsum(dt)]
+    a = terms.longitudinal_acceleration(NUMPY, x, np.zeros(N), t)
+    ds = 40.0 / (N - 1)
+    jump = (N - 1) // 2 - 1
+    assert a[jump] == pytest.approx((ds / 0.2 - ds / 0.4) / 0.3, rel=1e-6)
+    assert np.allclose(np.delete(a, jump), 0.0, atol=1e-6)
+    assert "acceleration" not in build(NlpConfig(collision="none", accel_limit=None)).g_slices
