@@ -97,7 +97,7 @@ class NlpConfig:
         if not self.dt_min > 0:
             raise ValueError(f"dt_min must be a positive number of seconds, got {self.dt_min}")
         if self.accel_limit is not None and not self.accel_limit > 0:
-            raise ValueError(f"accel_limit must be a positive number of m/s^2 or None, got {self.accel_limit}")
+            raise ValueError(f"accel_limit must be positive (m/s^2) or None, got {self.accel_limit}")
 
 
 @dataclass(frozen=True)
