@@ -86,7 +86,7 @@ def _zone_spans(zones: AccelerationBands, limit: float) -> list[tuple[str, float
 
 
 def plot_acceleration_distribution(
-    drives: dict[str, DriveResult],
+    drives: dict[str, DriveResult | list[DriveResult]],
     path,
     zones: AccelerationBands = COMFORT_ZONES,
     title: str | None = None,
@@ -94,20 +94,25 @@ def plot_acceleration_distribution(
 ) -> Path:
     """Fig. 4-like scatter of lateral (x) against longitudinal (y) seat acceleration, m/s^2.
 
-    The comfort zones are shaded as bands of |longitudinal| (the paper's measure) and labelled; the
-    resultant 3.5 m/s^2 circle is dashed. Each drive is one colour; at most ``max_points`` samples
-    per drive are drawn (evenly spaced in time). Writes a PNG to ``path`` and returns it.
+    ``drives`` maps a label (a method) to one drive or a list of drives (its seeds), drawn in one
+    colour; the legend gives each label's share of time with |longitudinal| and with the resultant
+    below 3.5 m/s^2, over all its drives. The comfort zones are shaded as bands of |longitudinal| (the
+    paper's measure) and labelled; the resultant 3.5 m/s^2 circle is dashed. At most ``max_points``
+    samples per drive are drawn (evenly spaced in time). Writes a PNG to ``path`` and returns it.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if not drives:
+    groups = {k: (v if isinstance(v, list) else [v]) for k, v in drives.items()}
+    groups = {k: v for k, v in groups.items() if v}
+    if not groups:
         raise ValueError("plot_acceleration_distribution needs at least one drive")
-    peak = max(max(np.max(np.abs(d.accel_long)), np.max(np.abs(d.accel_lat))) for d in drives.values())
+    every = [d for ds in groups.values() for d in ds]
+    peak = max(max(np.max(np.abs(d.accel_long)), np.max(np.abs(d.accel_lat))) for d in every)
     limit = max(5.0, 1.15 * float(peak))
-    fig, ax = plt.subplots(figsize=(7.5, 7.0))
+    fig, ax = plt.subplots(figsize=(10.5, 7.0))
     for label, lo, hi in _zone_spans(zones, limit):
         colour = _ZONE_COLOURS.get(label, "#eeeeee")
         for sign in (1.0, -1.0):
@@ -117,11 +122,18 @@ def plot_acceleration_distribution(
     phi = np.linspace(0.0, 2.0 * np.pi, 200)
     ax.plot(PAPER_COMFORT_BOUND * np.cos(phi), PAPER_COMFORT_BOUND * np.sin(phi), "k--", lw=1,
             label=f"resultant {PAPER_COMFORT_BOUND} m/s$^2$")
-    for name, d in drives.items():
-        step = max(1, d.t.size // max_points)
-        below = float(np.mean(np.abs(d.accel_long) < PAPER_COMFORT_BOUND))
-        ax.scatter(d.accel_lat[::step], d.accel_long[::step], s=4, alpha=0.5,
-                   label=f"{name} ({100 * below:.1f} % |a_long| < {PAPER_COMFORT_BOUND})")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, ds) in enumerate(groups.items()):
+        lon = np.concatenate([d.accel_long for d in ds])
+        lat = np.concatenate([d.accel_lat for d in ds])
+        below = float(np.mean(np.abs(lon) < PAPER_COMFORT_BOUND))
+        below_res = float(np.mean(np.hypot(lon, lat) < PAPER_COMFORT_BOUND))
+        text = (f"{name} ({len(ds)} drive{'s' * (len(ds) > 1)}): {100 * below:.1f} % |a_long|, "
+                f"{100 * below_res:.1f} % resultant < {PAPER_COMFORT_BOUND}")
+        for j, d in enumerate(ds):
+            step = max(1, d.t.size // max_points)
+            ax.scatter(d.accel_lat[::step], d.accel_long[::step], s=4, alpha=0.45,
+                       color=colours[i % len(colours)], label=text if j == 0 else None)
     ax.set_xlim(-limit, limit)
     ax.set_ylim(-limit, limit)
     ax.set_aspect("equal")
@@ -130,9 +142,10 @@ def plot_acceleration_distribution(
     heading = title or "Accelerations while driving the plans"
     ax.set_title(f"{heading}\n(kinematic bicycle simulation, not BeamNG)")
     ax.grid(True, lw=0.3)
-    ax.legend(loc="lower left", fontsize=8, markerscale=3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, markerscale=3, borderaxespad=0)
     fig.text(0.01, 0.01, "zone bounds other than 3.5 m/s$^2$ are assumptions (see dnfomp_nlp.sim)",
              fontsize=7, color="0.4")
+    fig.tight_layout()
     return _save(fig, path)
 
 

@@ -289,7 +289,7 @@ def add_drives(out: JobOutput, folder: Path) -> Path | None:
 
         d, metrics = drive_mod.drive_run(scenario, Trajectory.from_dict(record["trajectory"]))
         record["drive"] = metrics
-        drives.setdefault(f"{record['method']} seed {record['seed']}", d)
+        drives.setdefault(record["method"], []).append(d)
     if not drives:
         return None
     return drive_mod.plot_acceleration_distribution(drives, folder / "acceleration.png")
