@@ -62,6 +62,10 @@ class OuterLoopConfig:
     refinement round. weights: the loss weights (Table I by default; the sensitivity study varies them).
     time_budget_s: no new round starts once the plan has run this long (s); the best round so far is
     returned with its status, so a slow solver fails in bounded time instead of running on.
+    safety_margin (m): the field learns, and each round is accepted against, the ego footprint grown by
+    this much on every side (our addition: with 0 one plan passed the crossing car at 0.02 m and its
+    drive collided); plan() still verifies the real footprint. 0 turns it off; if the grown footprint
+    already touches something at the start, the real one is used.
     focus: also train around the moving obstacles' poses near the A* route
     (``geometry.moving_focus_poses``): the crossing car occupies a sliver of the (x, y, t) tube
     around the route, which samples around the route alone rarely hit. focus_window_s: when a
@@ -96,6 +100,7 @@ class OuterLoopConfig:
     warm_resolve: bool = True
     weights: Weights = Weights()
     time_budget_s: float = 30.0
+    safety_margin: float = 0.3
 
     def __post_init__(self) -> None:
         if self.n_rounds < 1:
@@ -153,6 +158,19 @@ class WarmState:
     warm: dict | None
     seed: int
     nlp: Nlp | None = None  # its analytic part (and derivatives) is reused by the re-solve
+
+
+def _with_margin(scenario, margin: float):
+    """The scenario with the ego footprint grown by ``margin`` m per side (itself if 0 or if invalid)."""
+    if margin <= 0:
+        return scenario
+    ego = dataclasses.replace(
+        scenario.ego, length=scenario.ego.length + 2 * margin, width=scenario.ego.width + 2 * margin
+    )
+    try:
+        return dataclasses.replace(scenario, ego=ego)
+    except ValueError:  # the grown car collides at the start: plan against the real one
+        return scenario
 
 
 def _new_field(scenario, loop: OuterLoopConfig, seed: int) -> CollisionField:
@@ -251,7 +269,8 @@ def run_nlp_outer_loop(
     t0 = time.perf_counter()
     model = _new_field(scenario, loop, seed)
     focus = moving_focus_poses(scenario, initial.poses) if loop.focus else None
-    trainer = FieldTrainer(model, label_function(scenario), TrainConfig(), seed, focus=focus)
+    guarded = _with_margin(scenario, loop.safety_margin)
+    trainer = FieldTrainer(model, label_function(guarded), TrainConfig(), seed, focus=focus)
     trainer.train_to_accuracy(
         initial.poses, target_accuracy=loop.target_accuracy, max_steps=loop.train_max_steps
     )
@@ -279,7 +298,7 @@ def run_nlp_outer_loop(
         trace += _round_trace(res, t0 - t_start, r)
 
         t0 = time.perf_counter()
-        report = check_trajectory(scenario, res.poses)
+        report = check_trajectory(guarded, res.poses)
         accuracy = _field_accuracy(trainer, res.poses)
         timings["check"] += time.perf_counter() - t0
         valid = bool(res.status.converged and report.collision_free)
@@ -421,7 +440,8 @@ def resolve_warm(
     timings = {"field_training": 0.0, "build": 0.0, "solve": 0.0, "verification": 0.0}
     t0 = time.perf_counter()
     trainer = copy.deepcopy(state.trainer)
-    trainer.label_fn = label_function(scenario)
+    guarded = _with_margin(scenario, loop.safety_margin)
+    trainer.label_fn = label_function(guarded)
     if loop.focus:
         trainer.focus = moving_focus_poses(scenario, state.poses)
     timings["field_training"] += time.perf_counter() - t0
@@ -445,12 +465,16 @@ def resolve_warm(
         timings["solve"] += time.perf_counter() - t0
         iterations += res.iterations
         t0 = time.perf_counter()
-        report = check_trajectory(scenario, res.poses)
+        report = check_trajectory(guarded, res.poses)
         timings["verification"] += time.perf_counter() - t0
         if res.status.converged and report.collision_free:
             break
         poses, warm = res.poses, res.warm
         target = _refine_target(res.poses, report, loop.focus_window_s)
+    t0 = time.perf_counter()
+    if guarded is not scenario:  # the verdict we report is the real footprint's
+        report = check_trajectory(scenario, res.poses)
+    timings["verification"] += time.perf_counter() - t0
     timings["total"] = sum(timings.values())
     new_state = dataclasses.replace(
         state, model=trainer.model, trainer=trainer, poses=res.poses, warm=res.warm, nlp=base
