@@ -194,14 +194,21 @@ def _build(
     warm: bool,
     base: Nlp | None = None,
 ) -> Nlp:
-    """Export the field with the right k and build the NLP (reusing ``base``'s analytic part).
+    """The NLP with ``model``'s current weights; also builds the solver instance (``prepare_fn``)
+    so that build and solve are timed apart.
 
-    Also builds the solver instance (``prepare_fn``) so that build and solve are timed apart.
+    With a fast-form ``base`` the weights are loaded into its export in place, so the same NLP and
+    solver instances serve every round; otherwise the field is exported anew (k points) and the NLP
+    rebuilt on ``base``'s analytic part.
     """
-    cfg = nlp_config(loop)
-    k = n_field_points(problem, cfg)
-    fn = to_casadi(model, k, form=loop.field_form) if k else None
-    nlp = base.with_field(fn) if base is not None else build_nlp(problem, loop.weights, fn, cfg)
+    if base is not None and loop.field_form == "fast" and base.field_fn is not None:
+        refresh_casadi(base.field_fn, model)
+        nlp = base
+    else:
+        cfg = nlp_config(loop)
+        k = n_field_points(problem, cfg)
+        fn = to_casadi(model, k, form=loop.field_form) if k else None
+        nlp = base.with_field(fn) if base is not None else build_nlp(problem, loop.weights, fn, cfg)
     if prepare_fn is not None:
         prepare_fn(nlp, warm)
     return nlp
@@ -280,13 +287,7 @@ def run_nlp_outer_loop(
     for r in range(loop.n_rounds):
         rounds = r + 1
         t0 = time.perf_counter()
-        if base is not None and loop.field_form == "fast" and base.field_fn is not None:
-            # same NLP, same solver instances: only the field's weights change between rounds
-            refresh_casadi(base.field_fn, model)
-            if warm is not None and prepare_fn is not None:
-                prepare_fn(base, True)
-        else:
-            base = _build(problem, model, loop, prepare_fn, warm is not None, base)
+        base = _build(problem, model, loop, prepare_fn, warm is not None, base)
         if z0 is None:
             z0 = base.pack(initial.poses)
         nlp = base.with_trust_region(z0, _trust_radius(base, loop))
@@ -453,10 +454,7 @@ def resolve_warm(
             trainer.refine(target, steps)
         timings["field_training"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        if base is not None and loop.field_form == "fast" and base.field_fn is not None:
-            refresh_casadi(base.field_fn, trainer.model)
-        else:
-            base = _build(state.problem, trainer.model, loop, state.prepare_fn, warm is not None, base)
+        base = _build(state.problem, trainer.model, loop, state.prepare_fn, warm is not None, base)
         z0 = base.pack(poses)
         nlp = base.with_trust_region(z0, _trust_radius(base, loop))
         timings["build"] += time.perf_counter() - t0
