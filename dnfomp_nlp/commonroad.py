@@ -551,9 +551,11 @@ def goal_reached_time(info: Mapping, trajectory) -> float | None:
 
 def _validated(d: dict, info: dict, path) -> Scenario:
     """``Scenario.from_dict(d)``; a start in collision names the CommonRoad obstacle ids."""
+    from dnfomp_nlp.geometry import check_scenario
+
     ids = info["obstacle_ids"]
     try:
-        return Scenario.from_dict(d)
+        return check_scenario(Scenario.from_dict(d))
     except ValueError as err:
         if "in collision" not in str(err):
             raise

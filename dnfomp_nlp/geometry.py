@@ -19,13 +19,17 @@ exact separating-axis test in numpy.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
 
-_STATIC_CACHE_KEY = "geometry.static"
+#: prepared static maps kept, least recently used first out (a replanning loop reuses one)
+_STATIC_CACHE_SIZE = 8
 #: a node grid is worth building from this many poses on; fewer go straight to shapely
 _GRID_MIN_POSES = 256
 #: at most this many nodes per grid axis (keeps the one-off build cost bounded on large maps)
@@ -230,23 +234,40 @@ def _lookup(grid: _Grid, x: np.ndarray, y: np.ndarray, nx: int, ny: int):
     return sd, ok
 
 
+_STATIC: OrderedDict[str, _StaticGeometry] = OrderedDict()
+_KEYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def static_key(scenario) -> str:
+    """A hash (hex) of what the static collision test depends on: bounds, static polygons, drivable
+    polygons and the ego footprint (length, width). Scenarios with equal keys share prepared data."""
+    key = _KEYS.get(scenario)
+    if key is None:
+        h = hashlib.sha256()
+        h.update(np.asarray(scenario.bounds, dtype=float).tobytes())
+        h.update(np.asarray([scenario.ego.length, scenario.ego.width], dtype=float).tobytes())
+        for tag, polys in (("static", scenario.static_obstacles), ("drivable", scenario.drivable or ())):
+            h.update(tag.encode())
+            for poly in polys:
+                h.update(np.ascontiguousarray(poly, dtype=float).tobytes())
+                h.update(b"|")
+        h.update(b"none" if scenario.drivable is None else b"some")
+        key = h.hexdigest()
+        _KEYS[scenario] = key
+    return key
+
+
 def _static(scenario) -> _StaticGeometry:
-    cache = scenario._cache
-    geo = cache.get(_STATIC_CACHE_KEY)
+    key = static_key(scenario)
+    geo = _STATIC.get(key)
     if geo is None:
         geo = _StaticGeometry(scenario)
-        cache[_STATIC_CACHE_KEY] = geo
+        _STATIC[key] = geo
+        while len(_STATIC) > _STATIC_CACHE_SIZE:
+            _STATIC.popitem(last=False)
+    else:
+        _STATIC.move_to_end(key)
     return geo
-
-
-def share_static_cache(source, target) -> None:
-    """Let ``target`` reuse ``source``'s prepared static map (same bounds, polygons and ego size).
-
-    Used by ``Scenario.with_moving_obstacles`` so that replanning loops do not rebuild grids.
-    """
-    geo = source._cache.get(_STATIC_CACHE_KEY)
-    if geo is not None:
-        target._cache[_STATIC_CACHE_KEY] = geo
 
 
 # ----------------------------------------------------------------------------- masks
@@ -261,7 +282,7 @@ def _moving_mask(scenario, poses: np.ndarray, index: int) -> np.ndarray:
     ego = scenario.ego
     op = obs.pose_at(poses[:, 3])
     reach = math.hypot(ego.length, ego.width) / 2 + math.hypot(obs.length, obs.width) / 2
-    near = np.hypot(op[:, 0] - poses[:, 0], op[:, 1] - poses[:, 1]) <= reach
+    near = (np.hypot(op[:, 0] - poses[:, 0], op[:, 1] - poses[:, 1]) <= reach) & obs.exists_at(poses[:, 3])
     hit = np.zeros(poses.shape[0], dtype=bool)
     if np.any(near):
         p, q = poses[near], op[near]
@@ -314,6 +335,25 @@ def collision_mask(scenario, poses, include_moving: bool = True) -> np.ndarray:
     return hit
 
 
+def check_scenario(scenario):
+    """``scenario`` itself, once its start is free at t = 0 (moving obstacles included) and its goal
+    pose is free of the static map (the arrival time is free, so moving obstacles there are fine).
+
+    Raises ValueError naming the pose and what it hits. ``plan()`` and the file loaders call it
+    before any work; the Scenario constructor checks only the data.
+    """
+    for key, t in (("start", 0.0), ("goal", None)):
+        p = getattr(scenario, key)
+        pose = np.array([[p.x, p.y, p.theta, 0.0 if t is None else t]])
+        reasons = collision_reasons(scenario, pose, include_moving=t is not None)
+        if reasons:
+            raise ValueError(
+                f"{key} pose ({p.x:.3f}, {p.y:.3f}, {p.theta:.3f}) of scenario {scenario.name!r} is in "
+                f"collision: {', '.join(reasons)}" + (" at t = 0" if t is not None else "")
+            )
+    return scenario
+
+
 def label_function(scenario, include_moving: bool = True):
     """A labelling callable ``f(poses (K, 4) ndarray) -> (K,) bool`` for the field trainer.
 
@@ -346,7 +386,7 @@ def moving_focus_poses(scenario, route_poses, radius: float = 15.0, dt: float = 
         p = ob.pose_at(ts)
         d2 = (p[:, None, 0] - route[None, :, 0]) ** 2 + (p[:, None, 1] - route[None, :, 1]) ** 2
         nearest = np.argmin(d2, axis=1)
-        keep = d2[np.arange(p.shape[0]), nearest] <= radius**2
+        keep = (d2[np.arange(p.shape[0]), nearest] <= radius**2) & ob.exists_at(ts)
         out.append(np.stack([p[keep, 0], p[keep, 1], route[nearest[keep], 2], ts[keep]], axis=1))
     return np.concatenate(out, axis=0)
 
@@ -372,9 +412,12 @@ def _clearances(scenario, p: np.ndarray, include_moving: bool) -> tuple[np.ndarr
     static = np.minimum(np.maximum(to_edge, 0.0), geo.region_distances(rects))
     moving = np.full(p.shape[0], np.inf)
     for obs in scenario.moving_obstacles if include_moving else ():
-        q = obs.pose_at(p[:, 3])
+        live = obs.exists_at(p[:, 3])
+        if not np.any(live):
+            continue
+        q = obs.pose_at(p[live, 3])
         orects = _rect_polygons(rectangle_corners(q[:, 0], q[:, 1], q[:, 2], obs.length, obs.width))
-        moving = np.minimum(moving, shapely.distance(rects, orects))
+        moving[live] = np.minimum(moving[live], shapely.distance(rects[live], orects))
     return static, moving
 
 

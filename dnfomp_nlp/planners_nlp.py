@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dnfomp_nlp.geometry import check_trajectory, label_function, moving_focus_poses
+from dnfomp_nlp.geometry import check_scenario, check_trajectory, label_function, moving_focus_poses
 from dnfomp_nlp.registry import MethodOutput, register_method
 from dnfomp_nlp.scenario import problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory
@@ -168,8 +168,8 @@ def _with_margin(scenario, margin: float):
         scenario.ego, length=scenario.ego.length + 2 * margin, width=scenario.ego.width + 2 * margin
     )
     try:
-        return dataclasses.replace(scenario, ego=ego)
-    except ValueError:  # the grown car collides at the start: plan against the real one
+        return check_scenario(dataclasses.replace(scenario, ego=ego))
+    except ValueError:  # the grown car collides at the start or goal: plan against the real one
         return scenario
 
 

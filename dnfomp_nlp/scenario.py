@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,13 +28,34 @@ from formulations.problem import Problem
 
 
 def _finite(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    # strict: a bool or a numeric string is a typo in a scenario file, not a number
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {type(value).__name__} {value!r}")
+    v = float(value)
     if not math.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return v
+
+
+def _number_array(name: str, values) -> np.ndarray:
+    """A float array from numbers only: bools and strings (which numpy would convert) are refused."""
+    if isinstance(values, np.ndarray) and values.dtype.kind in "iuf":
+        return values.astype(float)
+    if isinstance(values, (str, bytes, bool, np.bool_)):
+        raise ValueError(f"{name} must be numbers, got {type(values).__name__} {values!r}")
+    if isinstance(values, (list, tuple, np.ndarray)):
+        items = [_number_array(name, v) if not _is_number(v) else float(v) for v in values]
+        try:
+            return np.array(items, dtype=float)
+        except ValueError:
+            raise ValueError(f"{name} must be a regular array of numbers") from None
+    if _is_number(values):
+        return np.array(float(values))
+    raise ValueError(f"{name} must be numbers, got {type(values).__name__} {values!r}")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
 
 def _positive(name: str, value) -> float:
@@ -56,10 +77,7 @@ def _check_keys(name: str, d, required: set[str], optional: frozenset[str] = fro
 
 
 def _polygon(name: str, pts) -> np.ndarray:
-    try:
-        arr = np.array(pts, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a list of [x, y] points") from None
+    arr = _number_array(name, pts)
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise ValueError(f"{name} must be a list of [x, y] points, got shape {arr.shape}")
     if arr.shape[0] >= 2 and np.allclose(arr[0], arr[-1]):
@@ -77,45 +95,97 @@ def _polygon(name: str, pts) -> np.ndarray:
 
 @dataclass(frozen=True)
 class EgoSpec:
-    """The ego car: rectangle length/width (m), wheelbase (m), max curvature (1/m), desired speed (m/s)."""
+    """The ego car.
+
+    length, width: footprint rectangle (m); a pose is the footprint centre with the heading of its long
+    side. wheelbase (m). max_curvature (1/m): the steering limit, tan(max steering angle) / wheelbase.
+    desired_speed (m/s): the cruise speed v_e (a speed limit for the NLP). rear_axle (m): how far the
+    rear axle, the reference point of the kinematic single-track model, sits behind the footprint
+    centre; the non-holonomic constraint holds there. 0 is the paper's model (the footprint centre
+    moves along its heading). max_steering_rate (rad/s): bound on the steering angle's rate, or None
+    (unbounded, the paper). vehicle_type: the CommonRoad vehicle type id the parameters come from
+    (1 Ford Escort, 2 BMW 320i, 3 VW Vanagon), or None.
+    """
 
     length: float = 4.9
     width: float = 1.9
     wheelbase: float = 2.9
     max_curvature: float = 0.2
     desired_speed: float = 40.0 / 3.6
+    rear_axle: float = 0.0
+    max_steering_rate: float | None = None
+    vehicle_type: int | None = None
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            object.__setattr__(self, f.name, _positive(f"ego.{f.name}", getattr(self, f.name)))
+        for key in ("length", "width", "wheelbase", "max_curvature", "desired_speed"):
+            object.__setattr__(self, key, _positive(f"ego.{key}", getattr(self, key)))
+        rear = _finite("ego.rear_axle", self.rear_axle)
+        if not 0.0 <= rear <= 0.5 * self.length:
+            raise ValueError(f"ego.rear_axle must be in [0, length / 2] m, got {self.rear_axle!r}")
+        object.__setattr__(self, "rear_axle", rear)
+        if self.max_steering_rate is not None:
+            object.__setattr__(
+                self, "max_steering_rate", _positive("ego.max_steering_rate", self.max_steering_rate)
+            )
+        if self.vehicle_type is not None and (
+            not isinstance(self.vehicle_type, (int, np.integer)) or isinstance(self.vehicle_type, bool)
+            or self.vehicle_type < 1
+        ):
+            raise ValueError(f"ego.vehicle_type must be a positive integer or None, got {self.vehicle_type!r}"
+                             )
+
+    @property
+    def max_curvature_rate(self) -> float | None:
+        """Bound on d(curvature)/dt (1/(m s)) implied by the steering-rate limit, or None.
+
+        curvature = tan(delta) / wheelbase, so d curvature / dt = delta' / (wheelbase cos^2 delta);
+        bounding it by max_steering_rate / wheelbase is conservative: it implies |delta'| <= rate cos^2.
+        """
+        if self.max_steering_rate is None:
+            return None
+        return self.max_steering_rate / self.wheelbase
 
     def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name in _EGO_REQUIRED or getattr(self, f.name) != f.default}
 
     @classmethod
     def from_dict(cls, d: dict) -> EgoSpec:
-        _check_keys("ego", d, {f.name for f in fields(cls)})
+        _check_keys("ego", d, _EGO_REQUIRED, frozenset(f.name for f in fields(cls)) - _EGO_REQUIRED)
         return cls(**d)
+
+
+_EGO_REQUIRED = frozenset({"length", "width", "wheelbase", "max_curvature", "desired_speed"})
 
 
 @dataclass(frozen=True)
 class StartGoalPose:
-    """A pose of the ego centre: x, y (m), theta (rad)."""
+    """A pose of the ego's footprint centre: x, y (m), theta (rad); for the start optionally the
+    recorded speed v (m/s, >= 0) at t = 0, which the plan then starts with (None: free, the paper)."""
 
     x: float
     y: float
     theta: float
+    v: float | None = None
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            object.__setattr__(self, f.name, _finite(f.name, getattr(self, f.name)))
+        for key in ("x", "y", "theta"):
+            object.__setattr__(self, key, _finite(key, getattr(self, key)))
+        if self.v is not None:
+            v = _finite("v", self.v)
+            if v < 0.0:
+                raise ValueError(f"v must be a speed >= 0 m/s, got {self.v!r}")
+            object.__setattr__(self, "v", v)
 
     def to_dict(self) -> dict:
-        return {"x": self.x, "y": self.y, "theta": self.theta}
+        d = {"x": self.x, "y": self.y, "theta": self.theta}
+        if self.v is not None:
+            d["v"] = self.v
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, name: str = "pose") -> StartGoalPose:
-        _check_keys(name, d, {"x", "y", "theta"})
+        _check_keys(name, d, {"x", "y", "theta"}, frozenset({"v"}))
         try:
             return cls(**d)
         except ValueError as err:
@@ -125,12 +195,77 @@ class StartGoalPose:
         return np.array([self.x, self.y, self.theta])
 
 
+def _interval(name: str, value, lo_min: float = -math.inf) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    items = _as_list(name, value)
+    if len(items) != 2:
+        raise ValueError(f"{name} must be [low, high], got {value!r}")
+    lo, hi = (_finite(f"{name}[{i}]", v) for i, v in enumerate(items))
+    if not lo_min <= lo <= hi:
+        raise ValueError(f"{name} must satisfy {lo_min} <= low <= high, got {value!r}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class GoalRegion:
+    """Where and when the plan may end, around the scenario's goal pose.
+
+    The final pose's centre must lie in the box of half extents ``half_length`` x ``half_width`` (m)
+    around the goal position, aligned with the goal heading, and its heading within
+    ``heading_tolerance`` (rad) of the goal heading; all 0 (the default) fix the final pose exactly,
+    as the paper. time: (lo, hi) window for the arrival time (s), None = free. speed: (lo, hi) for the
+    speed of the last segment (m/s), None = free. JSON: ``"goal_region": {"half_length", "half_width",
+    "heading_tolerance", "time": [lo, hi] | null, "speed": [lo, hi] | null}`` (every key optional).
+    """
+
+    half_length: float = 0.0
+    half_width: float = 0.0
+    heading_tolerance: float = 0.0
+    time: tuple[float, float] | None = None
+    speed: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        for key in ("half_length", "half_width", "heading_tolerance"):
+            v = _finite(f"goal_region.{key}", getattr(self, key))
+            if v < 0.0:
+                raise ValueError(f"goal_region.{key} must be >= 0, got {v!r}")
+            object.__setattr__(self, key, v)
+        if self.heading_tolerance > math.pi:
+            raise ValueError(f"goal_region.heading_tolerance must be at most pi, got {self.heading_tolerance}"
+                             )
+        object.__setattr__(self, "time", _interval("goal_region.time", self.time, 0.0))
+        object.__setattr__(self, "speed", _interval("goal_region.speed", self.speed, 0.0))
+        if self.time is not None and self.time[1] <= 0.0:
+            raise ValueError(f"goal_region.time must end after t = 0, got {list(self.time)}")
+
+    @property
+    def is_point(self) -> bool:
+        """True when the final pose is fixed (no position or heading tolerance)."""
+        return self.half_length == 0.0 and self.half_width == 0.0 and self.heading_tolerance == 0.0
+
+    def to_dict(self) -> dict:
+        d = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v != f.default:
+                d[f.name] = list(v) if isinstance(v, tuple) else v
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GoalRegion:
+        _check_keys("goal_region", d, set(), frozenset(f.name for f in fields(cls)))
+        return cls(**d)
+
+
 @dataclass(frozen=True, eq=False)
 class MovingObstacle:
     """A rectangle (length, width in m) following timed samples t (s), x, y (m), theta (rad).
 
     Between samples the pose is interpolated linearly (heading the short way); before the first
-    and after the last sample the obstacle holds that pose.
+    and after the last sample ``pose_at`` holds that pose. ``existence`` (t0, t1) in s: the obstacle
+    is in the world only for t0 <= t <= t1 (CommonRoad: the time steps it has a state); the default
+    (-inf, inf) means always (it waits at its first pose and stays at its last one).
     """
 
     length: float
@@ -139,16 +274,14 @@ class MovingObstacle:
     x: np.ndarray
     y: np.ndarray
     theta: np.ndarray
+    existence: tuple[float, float] = (-math.inf, math.inf)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "length", _positive("moving obstacle length", self.length))
         object.__setattr__(self, "width", _positive("moving obstacle width", self.width))
         arrays = {}
         for key in ("t", "x", "y", "theta"):
-            try:
-                arr = np.array(getattr(self, key), dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"moving obstacle trajectory.{key} must be a list of numbers") from None
+            arr = _number_array(f"moving obstacle trajectory.{key}", getattr(self, key))
             if arr.ndim != 1 or arr.size < 1:
                 raise ValueError(f"moving obstacle trajectory.{key} must be a non-empty 1-D list")
             if not np.all(np.isfinite(arr)):
@@ -166,9 +299,17 @@ class MovingObstacle:
         unwrapped = np.unwrap(arrays["theta"])
         unwrapped.setflags(write=False)
         object.__setattr__(self, "_theta_unwrapped", unwrapped)
+        ex = _as_list("moving obstacle existence", self.existence)
+        if len(ex) != 2:
+            raise ValueError(f"moving obstacle existence must be (t0, t1), got {self.existence!r}")
+        t0, t1 = (float(v) if _is_number(v) else math.nan for v in ex)
+        if math.isnan(t0) or math.isnan(t1) or not t0 <= t1:
+            raise ValueError(f"moving obstacle existence must be numbers t0 <= t1 (s), got {self.existence!r}"
+                             )
+        object.__setattr__(self, "existence", (t0, t1))
 
     def pose_at(self, t) -> np.ndarray:
-        """Poses (K, 3) x, y, theta at times ``t`` (K,), s."""
+        """Poses (K, 3) x, y, theta at times ``t`` (K,), s (held at the ends; see ``exists_at``)."""
         tq = np.atleast_1d(np.asarray(t, dtype=float))
         return np.stack(
             [
@@ -179,25 +320,46 @@ class MovingObstacle:
             axis=1,
         )
 
+    def exists_at(self, t) -> np.ndarray:
+        """(K,) bool: is the obstacle in the world at times ``t`` (K,), s?"""
+        tq = np.atleast_1d(np.asarray(t, dtype=float))
+        return (tq >= self.existence[0]) & (tq <= self.existence[1])
+
+    @property
+    def always(self) -> bool:
+        """True when the obstacle exists at every time."""
+        return self.existence == (-math.inf, math.inf)
+
     def to_dict(self) -> dict:
-        return {
+        d = {
             "length": self.length,
             "width": self.width,
             "trajectory": {k: getattr(self, k).tolist() for k in ("t", "x", "y", "theta")},
         }
+        if not self.always:  # JSON has no infinity: an open end is null
+            d["existence"] = [v if math.isfinite(v) else None for v in self.existence]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, name: str = "moving_obstacles[i]") -> MovingObstacle:
-        _check_keys(name, d, {"length", "width", "trajectory"})
+        _check_keys(name, d, {"length", "width", "trajectory"}, frozenset({"existence"}))
         _check_keys(f"{name}.trajectory", d["trajectory"], {"t", "x", "y", "theta"})
         tr = d["trajectory"]
+        ex = d.get("existence", [None, None])
+        if not isinstance(ex, list) or len(ex) != 2:
+            raise ValueError(f"{name}.existence must be [t0 | null, t1 | null], got {ex!r}")
+        ex = (-math.inf if ex[0] is None else ex[0], math.inf if ex[1] is None else ex[1])
         try:
-            return cls(d["length"], d["width"], tr["t"], tr["x"], tr["y"], tr["theta"])
+            return cls(d["length"], d["width"], tr["t"], tr["x"], tr["y"], tr["theta"], ex)
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
 
 
+#: largest map side (m): the distance grids and the A* grid are sized by the map
+MAX_MAP_EXTENT = 10_000.0
+
 _SCENARIO_KEYS = {"name", "bounds", "static_obstacles", "ego", "start", "goal", "moving_obstacles"}
+_SCENARIO_OPTIONAL = frozenset({"drivable", "goal_region", "time_step"})
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,12 +369,16 @@ class Scenario:
     name: label. bounds: (xmin, ymin, xmax, ymax), m; everything outside is restricted.
     static_obstacles: tuple of (M_i, 2) polygons (restricted zones, convex or not).
     drivable: tuple of (M_i, 2) polygons or None; when given the ego footprint must lie inside their
-    union. ego: EgoSpec. start: pose at t = 0. goal: pose, arrival time free.
-    moving_obstacles: tuple of MovingObstacle.
+    union. ego: EgoSpec. start: pose at t = 0 (with the recorded speed ``start.v`` when known).
+    goal: the target pose; goal_region: how far from it the plan may end, and when (default: exactly
+    there, at a free time). moving_obstacles: tuple of MovingObstacle. time_step: the time grid of
+    the scenario's source (s; CommonRoad's dt), on which exported plans are sampled, or None.
 
-    Construction validates everything (a ValueError names the offending field), including that the
-    start is collision-free at t = 0 (moving obstacles included) and the goal is free of the static
-    map. Instances are immutable; geometry caches derived data in a private field.
+    Construction checks the data (types, shapes, ranges; a ValueError names the offending field);
+    whether the start and goal are free of collisions is a question for the geometry
+    (``dnfomp_nlp.geometry.check_scenario``), which ``plan()`` and the loaders ask before any work.
+    Instances are immutable and hold no derived state: the geometry caches its prepared data by the
+    static map's content (``geometry.static_key``).
     """
 
     name: str
@@ -223,7 +389,8 @@ class Scenario:
     start: StartGoalPose
     goal: StartGoalPose
     moving_obstacles: tuple = ()
-    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    goal_region: GoalRegion = GoalRegion()
+    time_step: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -233,6 +400,12 @@ class Scenario:
             raise ValueError(f"bounds must be [xmin, ymin, xmax, ymax], got {len(b)} numbers")
         if not (b[2] > b[0] and b[3] > b[1]):
             raise ValueError(f"bounds must satisfy xmax > xmin and ymax > ymin, got {list(b)}")
+        extent = max(b[2] - b[0], b[3] - b[1])
+        if extent > MAX_MAP_EXTENT:
+            raise ValueError(
+                f"bounds span {extent:.0f} m; at most {MAX_MAP_EXTENT:.0f} m is supported "
+                "(the distance grids and the A* grid are sized by the map)"
+            )
         object.__setattr__(self, "bounds", b)
         statics = tuple(
             _polygon(f"static_obstacles[{i}]", p)
@@ -251,25 +424,17 @@ class Scenario:
         for key in ("start", "goal"):
             if not isinstance(getattr(self, key), StartGoalPose):
                 raise ValueError(f"{key} must be a StartGoalPose, got {type(getattr(self, key)).__name__}")
+        if self.goal.v is not None:
+            raise ValueError("goal.v is not used: give the arrival speed as goal_region.speed = [low, high]")
+        if not isinstance(self.goal_region, GoalRegion):
+            raise ValueError(f"goal_region must be a GoalRegion, got {type(self.goal_region).__name__}")
+        if self.time_step is not None:
+            object.__setattr__(self, "time_step", _positive("time_step", self.time_step))
         movers = tuple(_as_list("moving_obstacles", self.moving_obstacles))
         for i, m in enumerate(movers):
             if not isinstance(m, MovingObstacle):
                 raise ValueError(f"moving_obstacles[{i}] must be a MovingObstacle, got {type(m).__name__}")
         object.__setattr__(self, "moving_obstacles", movers)
-        self._check_start_goal()
-
-    def _check_start_goal(self) -> None:
-        from dnfomp_nlp.geometry import collision_reasons  # geometry reads Scenario; import late
-
-        for key, t in (("start", 0.0), ("goal", None)):
-            p = getattr(self, key)
-            pose = np.array([[p.x, p.y, p.theta, 0.0 if t is None else t]])
-            reasons = collision_reasons(self, pose, include_moving=t is not None)
-            if reasons:
-                raise ValueError(
-                    f"{key} pose ({p.x:.3f}, {p.y:.3f}, {p.theta:.3f}) is in collision: {', '.join(reasons)}"
-                    + (" at t = 0" if t is not None else "")
-                )
 
     # ----------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
@@ -287,12 +452,16 @@ class Scenario:
             goal=self.goal.to_dict(),
             moving_obstacles=[m.to_dict() for m in self.moving_obstacles],
         )
+        if self.goal_region != GoalRegion():
+            d["goal_region"] = self.goal_region.to_dict()
+        if self.time_step is not None:
+            d["time_step"] = self.time_step
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> Scenario:
         """Parse and validate the JSON shape; unknown or missing keys raise ValueError."""
-        _check_keys("scenario", d, _SCENARIO_KEYS, frozenset({"drivable"}))
+        _check_keys("scenario", d, _SCENARIO_KEYS, _SCENARIO_OPTIONAL)
         movers = tuple(
             MovingObstacle.from_dict(m, f"moving_obstacles[{i}]")
             for i, m in enumerate(_as_list("moving_obstacles", d["moving_obstacles"]))
@@ -306,6 +475,8 @@ class Scenario:
             start=StartGoalPose.from_dict(d["start"], "start"),
             goal=StartGoalPose.from_dict(d["goal"], "goal"),
             moving_obstacles=movers,
+            goal_region=GoalRegion.from_dict(d["goal_region"]) if "goal_region" in d else GoalRegion(),
+            time_step=d.get("time_step"),
         )
 
     # ----------------------------------------------------------------- derived
@@ -313,12 +484,14 @@ class Scenario:
         """A generous time horizon for a plan, s.
 
         max(2 x straight start-goal distance / desired speed, last sample time of any moving
-        obstacle, 1 s). The factor 2 covers a road route up to twice the straight distance (an
-        L-shaped route is at most sqrt(2) times) at desired speed, or waiting for an obstacle.
+        obstacle, end of the goal time window, 1 s). The factor 2 covers a road route up to twice the
+        straight distance (an L-shaped route is at most sqrt(2) times) at desired speed, or waiting.
         """
         d = math.hypot(self.goal.x - self.start.x, self.goal.y - self.start.y)
         t_last = max((float(m.t[-1]) for m in self.moving_obstacles), default=0.0)
-        return max(2.0 * d / self.ego.desired_speed, t_last, 1.0)
+        window = self.goal_region.time
+        t_goal = window[1] if window is not None and math.isfinite(window[1]) else 0.0
+        return max(2.0 * d / self.ego.desired_speed, t_last, t_goal, 1.0)
 
     def without_moving_obstacles(self) -> Scenario:
         """The same scenario with no moving obstacles (the static problem)."""
@@ -326,11 +499,7 @@ class Scenario:
 
     def with_moving_obstacles(self, obstacles) -> Scenario:
         """The same scenario with ``obstacles`` (iterable of MovingObstacle) as its moving obstacles."""
-        from dnfomp_nlp.geometry import share_static_cache
-
-        new = replace(self, moving_obstacles=tuple(obstacles))
-        share_static_cache(self, new)
-        return new
+        return replace(self, moving_obstacles=tuple(obstacles))
 
 
 def _as_list(name: str, value) -> list:
@@ -356,7 +525,9 @@ def load_scenario(name_or_path) -> Scenario:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as err:
             raise ValueError(f"scenario file {path} is not valid JSON: {err}") from None
-        return Scenario.from_dict(data)
+        from dnfomp_nlp.geometry import check_scenario
+
+        return check_scenario(Scenario.from_dict(data))
     if suffix == ".xml":
         from dnfomp_nlp.commonroad import load_commonroad
 

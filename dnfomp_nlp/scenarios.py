@@ -180,7 +180,7 @@ def _lane_pose(rng, road_x, road_y, bounds):
 
 def _try_random_city(seed: int) -> Scenario | None:
     from dnfomp_nlp.astar import astar_trajectory
-    from dnfomp_nlp.geometry import check_trajectory
+    from dnfomp_nlp.geometry import check_scenario, check_trajectory
 
     rng = np.random.default_rng(seed)
     bounds = _BOUNDS
@@ -228,8 +228,8 @@ def _try_random_city(seed: int) -> Scenario | None:
         s_ref = abs(route.x[k] - path[0, 0])
     obs = timed_obstacle(path, speed, s_ref=s_ref, t_ref=float(route.t[k]))
     try:
-        scenario = static.with_moving_obstacles((obs,))
-    except ValueError:
+        scenario = check_scenario(static.with_moving_obstacles((obs,)))
+    except ValueError:  # the car starts on the ego
         return None
     if check_trajectory(scenario, route).collision_free:
         return None
@@ -261,8 +261,4 @@ def random_city(seed: int) -> Scenario:
 def _renamed(sc: Scenario, name: str) -> Scenario:
     from dataclasses import replace
 
-    from dnfomp_nlp.geometry import share_static_cache
-
-    new = replace(sc, name=name)
-    share_static_cache(sc, new)
-    return new
+    return replace(sc, name=name)

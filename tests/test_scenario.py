@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from dnfomp_nlp.astar import astar_trajectory
-from dnfomp_nlp.geometry import check_trajectory
-from dnfomp_nlp.scenario import EgoSpec, MovingObstacle, Scenario, load_scenario, save_scenario
+from dnfomp_nlp.geometry import check_scenario, check_trajectory, collision_mask
+from dnfomp_nlp.scenario import (
+    EgoSpec,
+    GoalRegion,
+    MovingObstacle,
+    Scenario,
+    StartGoalPose,
+    load_scenario,
+    save_scenario,
+)
 from dnfomp_nlp.scenarios import SCENARIOS, random_city
 
 
@@ -68,18 +76,84 @@ def _broken(edit):
         (lambda d: d["moving_obstacles"][0]["trajectory"].update(x=[5.0, 5.0, 5.0], y=[20.0] * 3),
          "start pose .* moving:0"),
         (lambda d: d.update(bounds=[0, 0, -1, 30]), "xmax > xmin"),
+        (lambda d: d.update(bounds=[0, 0, 1e6, 30]), "at most"),
         (lambda d: d.pop("goal"), "missing keys"),
+        # strict JSON types: a bool or a numeric string is not a number
+        (lambda d: d["ego"].update(width=True), "ego.width must be a number, got bool"),
+        (lambda d: d["start"].update(x="20"), "x must be a number, got str"),
+        (lambda d: d["static_obstacles"][0].__setitem__(0, [20.0, True]), "static_obstacles.0. must be numbers"),
+        (lambda d: d["moving_obstacles"][0]["trajectory"].update(t=["0", "2", "4"]), "trajectory.t must be numbers"),
+        (lambda d: d["start"].update(v=-1.0), "v must be a speed"),
+        (lambda d: d["goal"].update(v=3.0), "goal.v is not used"),
+        (lambda d: d.update(goal_region={"time": [5.0, 1.0]}), "goal_region.time"),
+        (lambda d: d.update(goal_region={"half_length": -1.0}), "goal_region.half_length"),
+        (lambda d: d.update(goal_region={"colour": 1}), "unknown keys"),
+        (lambda d: d["moving_obstacles"][0].update(existence=[3.0, 1.0]), "existence"),
+        (lambda d: d.update(time_step=0.0), "time_step must be positive"),
     ],
 )
 def test_validation_errors(edit, match):
     with pytest.raises(ValueError, match=match):
-        Scenario.from_dict(_broken(edit))
+        check_scenario(Scenario.from_dict(_broken(edit)))
+
+
+def test_collisions_are_the_geometry_s_question_not_the_constructor_s():
+    # a recorded start in collision is data the constructor accepts; check_scenario (called by plan()
+    # and the file loaders) refuses it with the reason
+    d = _broken(lambda d: d["start"].update(x=25.0, y=5.0))
+    sc = Scenario.from_dict(d)
+    with pytest.raises(ValueError, match="start pose .* static"):
+        check_scenario(sc)
 
 
 def test_goal_only_checked_against_static_map():
     # a moving obstacle parked on the goal at t = 0 is fine: the arrival time is free
     d = _broken(lambda d: d["moving_obstacles"][0]["trajectory"].update(x=[45.0] * 3, y=[20.0] * 3))
-    Scenario.from_dict(d)
+    assert check_scenario(Scenario.from_dict(d)).name == "small"
+
+
+def test_optional_fields_round_trip_and_defaults():
+    d = _small()
+    d["start"]["v"] = 3.5
+    d["goal_region"] = {"half_length": 2.0, "half_width": 1.0, "heading_tolerance": 0.2, "time": [4.0, 6.0],
+                        "speed": [0.0, 5.0]}
+    d["time_step"] = 0.1
+    d["ego"].update(rear_axle=1.3, max_steering_rate=0.4, vehicle_type=2)
+    d["moving_obstacles"][0]["existence"] = [1.0, None]
+    sc = Scenario.from_dict(d)
+    assert sc.to_dict() == d
+    assert sc.start.v == 3.5 and sc.goal_region.time == (4.0, 6.0) and not sc.goal_region.is_point
+    assert sc.moving_obstacles[0].existence == (1.0, math.inf)
+    assert sc.ego.max_curvature_rate == pytest.approx(0.4 / 2.9)
+    assert sc.horizon_hint() >= 6.0
+    # defaults: a point goal at a free time, an obstacle that always exists, the paper's car model
+    plain = Scenario.from_dict(_small())
+    assert plain.goal_region == GoalRegion() and plain.goal_region.is_point and plain.start.v is None
+    assert plain.moving_obstacles[0].always and plain.ego.rear_axle == 0.0
+    assert "goal_region" not in plain.to_dict() and "existence" not in plain.to_dict()["moving_obstacles"][0]
+
+
+def test_obstacle_existence_interval_is_respected_by_the_geometry():
+    # an obstacle parked on the ego's path that exists only for 1 <= t <= 2 s
+    ob = MovingObstacle(4.0, 2.0, [0.0], [30.0], [20.0], [0.0], existence=(1.0, 2.0))
+    sc = Scenario.from_dict(_small()).with_moving_obstacles((ob,))
+    poses = np.array([[30.0, 20.0, 0.0, t] for t in (0.5, 1.0, 1.5, 2.0, 2.5)])
+    assert collision_mask(sc, poses).tolist() == [False, True, True, True, False]
+    assert check_scenario(sc.with_moving_obstacles((MovingObstacle(
+        4.0, 2.0, [0.0], [5.0], [20.0], [0.0], existence=(0.5, 9.0)),))).name == "small"
+    with pytest.raises(ValueError, match="moving:0"):
+        check_scenario(sc.with_moving_obstacles((MovingObstacle(4.0, 2.0, [0.0], [5.0], [20.0], [0.0]),)))
+
+
+def test_scenarios_with_the_same_static_map_share_prepared_geometry():
+    from dnfomp_nlp.geometry import _static, static_key
+
+    a = Scenario.from_dict(_small())
+    b = a.without_moving_obstacles()
+    assert static_key(a) == static_key(b) and _static(a) is _static(b)
+    grown = Scenario.from_dict(_broken(lambda d: d["ego"].update(width=2.5)))
+    assert static_key(grown) != static_key(a)
+    assert StartGoalPose(1.0, 2.0, 0.0).to_dict() == {"x": 1.0, "y": 2.0, "theta": 0.0}
 
 
 def test_unknown_name_lists_known(tmp_path):
