@@ -359,7 +359,7 @@ class MovingObstacle:
 MAX_MAP_EXTENT = 10_000.0
 
 _SCENARIO_KEYS = {"name", "bounds", "static_obstacles", "ego", "start", "goal", "moving_obstacles"}
-_SCENARIO_OPTIONAL = frozenset({"drivable", "goal_region", "time_step"})
+_SCENARIO_OPTIONAL = frozenset({"drivable", "goal_region", "time_step", "source"})
 
 
 @dataclass(frozen=True, eq=False)
@@ -373,6 +373,8 @@ class Scenario:
     goal: the target pose; goal_region: how far from it the plan may end, and when (default: exactly
     there, at a free time). moving_obstacles: tuple of MovingObstacle. time_step: the time grid of
     the scenario's source (s; CommonRoad's dt), on which exported plans are sampled, or None.
+    source: where the scenario came from, for tools that need the original (a CommonRoad file path,
+    ``"<path>#<planning problem id>"``), or None.
 
     Construction checks the data (types, shapes, ranges; a ValueError names the offending field);
     whether the start and goal are free of collisions is a question for the geometry
@@ -391,6 +393,7 @@ class Scenario:
     moving_obstacles: tuple = ()
     goal_region: GoalRegion = GoalRegion()
     time_step: float | None = None
+    source: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -430,6 +433,8 @@ class Scenario:
             raise ValueError(f"goal_region must be a GoalRegion, got {type(self.goal_region).__name__}")
         if self.time_step is not None:
             object.__setattr__(self, "time_step", _positive("time_step", self.time_step))
+        if self.source is not None and not isinstance(self.source, str):
+            raise ValueError(f"source must be a string or None, got {type(self.source).__name__}")
         movers = tuple(_as_list("moving_obstacles", self.moving_obstacles))
         for i, m in enumerate(movers):
             if not isinstance(m, MovingObstacle):
@@ -456,6 +461,8 @@ class Scenario:
             d["goal_region"] = self.goal_region.to_dict()
         if self.time_step is not None:
             d["time_step"] = self.time_step
+        if self.source is not None:
+            d["source"] = self.source
         return d
 
     @classmethod
@@ -477,6 +484,7 @@ class Scenario:
             moving_obstacles=movers,
             goal_region=GoalRegion.from_dict(d["goal_region"]) if "goal_region" in d else GoalRegion(),
             time_step=d.get("time_step"),
+            source=d.get("source"),
         )
 
     # ----------------------------------------------------------------- derived

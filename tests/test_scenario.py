@@ -118,6 +118,7 @@ def test_optional_fields_round_trip_and_defaults():
     d["goal_region"] = {"half_length": 2.0, "half_width": 1.0, "heading_tolerance": 0.2, "time": [4.0, 6.0],
                         "speed": [0.0, 5.0]}
     d["time_step"] = 0.1
+    d["source"] = "scenario.xml#1"
     d["ego"].update(rear_axle=1.3, max_steering_rate=0.4, vehicle_type=2)
     d["moving_obstacles"][0]["existence"] = [1.0, None]
     sc = Scenario.from_dict(d)
