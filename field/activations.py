@@ -41,32 +41,70 @@ def _relu_derivs(a, order=2):
     return a * d1, d1, np.zeros_like(a)
 
 
-def _softplus_derivs(a, order=2):
-    # e = exp(-b|a|) in (0, 1]: softplus = max(a, 0) + log(1 + e) / b, never overflows; the
-    # logistic is 1/(1+e) for a >= 0 and e/(1+e) = 1 - 1/(1+e) for a < 0 (copysign, no branch);
-    # its derivative b s (1 - s) = b e / (1+e)^2 is the same for both signs.
-    e = np.abs(a)
-    e *= -SOFTPLUS_BETA
-    np.exp(e, out=e)
-    opl = e + 1
-    value = np.log(opl)
-    value *= 1 / SOFTPLUS_BETA
-    value += np.maximum(a, 0)
-    if order == 0:
-        return value, None, None
-    inv = 1 / opl
-    s = inv - 0.5
-    np.copysign(s, a, out=s)
-    s += 0.5
-    d2 = inv * inv
-    d2 *= e
-    d2 *= SOFTPLUS_BETA
-    return value, s, d2
+def _softplus_derivs_beta(beta: float):
+    """(value, d1, d2) of ``softplus_beta(a) = log(1 + exp(beta a)) / beta`` in numpy."""
+
+    def derivs(a, order=2):
+        # e = exp(-b|a|) in (0, 1]: softplus = max(a, 0) + log(1 + e) / b, never overflows; the
+        # logistic is 1/(1+e) for a >= 0 and e/(1+e) = 1 - 1/(1+e) for a < 0 (copysign, no branch);
+        # its derivative b s (1 - s) = b e / (1+e)^2 is the same for both signs.
+        e = np.abs(a)
+        e *= -beta
+        np.exp(e, out=e)
+        opl = e + 1
+        value = np.log(opl)
+        value *= 1 / beta
+        value += np.maximum(a, 0)
+        if order == 0:
+            return value, None, None
+        inv = 1 / opl
+        s = inv - 0.5
+        np.copysign(s, a, out=s)
+        s += 0.5
+        d2 = inv * inv
+        d2 *= e
+        d2 *= beta
+        return value, s, d2
+
+    return derivs
 
 
-def _softplus_casadi(a):
-    # overflow-free form: max(a, 0) + log1p(exp(-beta |a|)) / beta
-    return ca.fmax(a, 0) + ca.log1p(ca.exp(-SOFTPLUS_BETA * ca.fabs(a))) / SOFTPLUS_BETA
+def _softplus_casadi_beta(beta: float):
+    def casadi_fn(a):
+        # overflow-free form: max(a, 0) + log1p(exp(-beta |a|)) / beta
+        return ca.fmax(a, 0) + ca.log1p(ca.exp(-beta * ca.fabs(a))) / beta
+
+    return casadi_fn
+
+
+def softplus_activation(beta: float, name: str | None = None) -> Activation:
+    """Softplus ``log(1 + exp(beta a)) / beta`` (beta in 1 / units of the pre-activation ``a``).
+
+    It tends to ReLU as beta grows: its largest gap to ``max(a, 0)`` is ``log(2) / beta`` (at a = 0).
+    """
+    beta = float(beta)
+    if not (np.isfinite(beta) and beta > 0):
+        raise ValueError(f"softplus beta must be finite and > 0, got {beta!r}")
+    return Activation(
+        name if name is not None else f"softplus(beta={beta:g})",
+        lambda a: torch.nn.functional.softplus(a, beta=beta),
+        _softplus_derivs_beta(beta),
+        _softplus_casadi_beta(beta),
+        zero_curvature=False,
+    )
+
+
+def smoothed(act: Activation, smooth_relu: float | None) -> Activation:
+    """``act`` itself, or for a ReLU and a beta ``smooth_relu`` the softplus of that beta.
+
+    The paper's networks are ReLU; IPOPT wants twice-differentiable functions, so an export may
+    evaluate the trained ReLU weights with a softplus in place of each ReLU (issue 14, item 4).
+    """
+    if smooth_relu is None:
+        return act
+    if act.name != "relu":
+        raise ValueError(f"smooth_relu applies to ReLU networks only; this one uses {act.name!r}")
+    return softplus_activation(smooth_relu, name=f"relu~softplus(beta={float(smooth_relu):g})")
 
 
 def _tanh_derivs(a, order=2):
@@ -98,13 +136,7 @@ def _silu_casadi(a):
 
 ACTIVATIONS: dict[str, Activation] = {
     "relu": Activation("relu", torch.relu, _relu_derivs, lambda a: ca.fmax(a, 0), zero_curvature=True),
-    "softplus": Activation(
-        "softplus",
-        lambda a: torch.nn.functional.softplus(a, beta=SOFTPLUS_BETA),
-        _softplus_derivs,
-        _softplus_casadi,
-        zero_curvature=False,
-    ),
+    "softplus": softplus_activation(SOFTPLUS_BETA, name="softplus"),
     "tanh": Activation("tanh", torch.tanh, _tanh_derivs, ca.tanh, zero_curvature=False),
     "silu": Activation("silu", torch.nn.functional.silu, _silu_derivs, _silu_casadi, zero_curvature=False),
 }

@@ -1,6 +1,9 @@
 """Export of a frozen collision field to CasADi, and the parity check against torch.
 
-Two forms map a ``4 x k`` matrix of poses (rows x, y, theta, t) to a ``1 x k`` row of logits:
+Two forms map a ``d x k`` matrix of samples to a ``1 x k`` row of logits: for the per-plan
+:class:`field.CollisionField` d = 4 (rows x, y, theta, t); for a :class:`field.network.FieldNetwork`
+d is its encoding's input count (7 for the pair field, 3 for the map field). Below, "pose" means
+one column, and 4 reads d for a FieldNetwork:
 
 - ``"plain"``: every layer mirrored as CasADi MX operations on constant float64 weights. CasADi's
   own AD gives exact derivatives of every order; it is the parity reference, and slow (tens of ms
@@ -19,6 +22,10 @@ CasADi keeps only a raw pointer to a Python callback, so a callback collected by
 NLP still uses it would crash the process. The fast form is therefore returned as the value
 callback itself (which holds its derivative callbacks) and is additionally pinned for the life of
 the process: the cost is one copy of the weights (about 0.3 MB for 3 x 128) per export.
+
+``smooth_relu=beta`` exports a ReLU network with softplus of that beta in place of each ReLU (the
+torch model is unchanged; :func:`check_field_parity` with the same argument compares against a
+torch copy with the same substitution).
 """
 
 from __future__ import annotations
@@ -31,8 +38,10 @@ import casadi as ca
 import numpy as np
 import torch
 
-from field.kernels import CachedEvaluator, FrozenField, freeze
+from field.activations import smoothed
+from field.kernels import CachedEvaluator, FrozenField, FrozenNetwork, freeze
 from field.model import CollisionField
+from field.network import FieldNetwork
 
 PARITY_TOL = 1e-6
 FUNCTION_NAME = "collision_field"
@@ -46,9 +55,10 @@ class FieldParityError(ValueError):
 # plain form
 
 
-def _plain_expression(ff: FrozenField, pmat: ca.MX) -> ca.MX:
-    """MX ``1 x k`` logits of the ``4 x k`` pose matrix, layer by layer from constant weights."""
-    k = pmat.size2()
+def _plain_encoding(ff: FrozenField | FrozenNetwork, pmat: ca.MX) -> ca.MX:
+    """MX ``nz x k`` features of the ``d x k`` input matrix."""
+    if isinstance(ff, FrozenNetwork):
+        return ff.encoding.casadi(pmat)
     u = (pmat[0, :] - ff.centre[0]) * ff.scale[0]
     v = (pmat[1, :] - ff.centre[1]) * ff.scale[1]
     rows = [u, v]
@@ -63,39 +73,45 @@ def _plain_expression(ff: FrozenField, pmat: ca.MX) -> ca.MX:
     if ff.fourier is not None:
         s = ca.mtimes(ca.DM(ff.fourier), ca.vertcat(*q[: ff.fourier.shape[1]]))
         rows += [ca.sin(s), ca.cos(s)]
-    h = ca.vertcat(*rows)
+    return ca.vertcat(*rows)
+
+
+def _plain_expression(ff: FrozenField | FrozenNetwork, pmat: ca.MX) -> ca.MX:
+    """MX ``1 x k`` logits of the ``d x k`` input matrix, layer by layer from constant weights."""
+    k = pmat.size2()
+    h = _plain_encoding(ff, pmat)
     for w, b in zip(ff.weights, ff.biases, strict=True):
         a = ca.mtimes(ca.DM(w), h) + ca.repmat(ca.DM(b), 1, k)
         h = ff.act.casadi_fn(a)
     return ca.mtimes(ca.DM(ff.w_out).T, h) + ff.b_out
 
 
-def _plain_function(ff: FrozenField, k: int) -> ca.Function:
-    pmat = ca.MX.sym("P", 4, k)
-    return ca.Function(FUNCTION_NAME, [pmat], [_plain_expression(ff, pmat)], ["P"], ["logits"])
+def _plain_function(ff: FrozenField | FrozenNetwork, k: int, name: str) -> ca.Function:
+    pmat = ca.MX.sym("P", ff.n_in, k)
+    return ca.Function(name, [pmat], [_plain_expression(ff, pmat)], ["P"], ["logits"])
 
 
 # ---------------------------------------------------------------------------------------------
 # fast form
 
 
-def _jac_sparsity(k: int) -> ca.Sparsity:
-    """``k x 4k``: row i (pose i's logit) depends on columns 4i..4i+3 (pose i's x, y, theta, t)."""
-    rows = np.repeat(np.arange(k), 4)
-    return ca.Sparsity.triplet(k, 4 * k, rows.tolist(), np.arange(4 * k).tolist())
+def _jac_sparsity(k: int, d: int = 4) -> ca.Sparsity:
+    """``k x dk``: row i (pose i's logit) depends on columns di..di+d-1 (pose i's inputs)."""
+    rows = np.repeat(np.arange(k), d)
+    return ca.Sparsity.triplet(k, d * k, rows.tolist(), np.arange(d * k).tolist())
 
 
-def _hess_sparsity(k: int) -> ca.Sparsity:
-    """``(k * 4k) x 4k``: d vec(J) / d vec(P); entry J[i, 4i+a] depends on P[b, i] (b = 0..3)."""
-    i, a, b = np.meshgrid(np.arange(k), np.arange(4), np.arange(4), indexing="ij")
-    rows = (i + (4 * i + a) * k).ravel()
-    cols = (4 * i + b).ravel()
-    return ca.Sparsity.triplet(k * 4 * k, 4 * k, rows.tolist(), cols.tolist())
+def _hess_sparsity(k: int, d: int = 4) -> ca.Sparsity:
+    """``(k * dk) x dk``: d vec(J) / d vec(P); entry J[i, di+a] depends on P[b, i] (b < d)."""
+    i, a, b = np.meshgrid(np.arange(k), np.arange(d), np.arange(d), indexing="ij")
+    rows = (i + (d * i + a) * k).ravel()
+    cols = (d * i + b).ravel()
+    return ca.Sparsity.triplet(k * d * k, d * k, rows.tolist(), cols.tolist())
 
 
-def _poses_from(buf) -> np.ndarray:
-    """The (4, k) pose input's column-major nonzero buffer as a (k, 4) float64 array."""
-    return np.frombuffer(buf, dtype=np.float64).reshape(-1, 4)
+def _poses_from(buf, d: int = 4) -> np.ndarray:
+    """The (d, k) input's column-major nonzero buffer as a (k, d) float64 array."""
+    return np.frombuffer(buf, dtype=np.float64).reshape(-1, d)
 
 
 def _write(buf, values: np.ndarray) -> None:
@@ -109,7 +125,7 @@ class _Base(ca.Callback):
 
     def __init__(self, name: str, ev: CachedEvaluator, k: int, in_sp, out_sp, opts: dict | None = None):
         ca.Callback.__init__(self)
-        self.ev, self.k = ev, k
+        self.ev, self.k, self.d = ev, k, ev.ff.n_in
         self._in_sp, self._out_sp = in_sp, out_sp
         self._children = []  # derivative callbacks must outlive this one
         self.construct(name, dict(opts or {}))
@@ -136,28 +152,28 @@ class _FieldHess(_Base):
     """(P, logits, J) -> (dJ/dP in CasADi's (k*4k) x 4k layout, dJ/dlogits = 0)."""
 
     def __init__(self, name, ev, k, opts=None):
-        dense = ca.Sparsity.dense
-        in_sp = [dense(4, k), dense(1, k), _jac_sparsity(k)]
-        out_sp = [_hess_sparsity(k), ca.Sparsity(k * 4 * k, k)]
+        dense, d = ca.Sparsity.dense, ev.ff.n_in
+        in_sp = [dense(d, k), dense(1, k), _jac_sparsity(k, d)]
+        out_sp = [_hess_sparsity(k, d), ca.Sparsity(k * d * k, k)]
         super().__init__(name, ev, k, in_sp, out_sp, opts)
 
     def eval_buffer(self, arg, res):
-        hess = self.ev.hess(_poses_from(arg[0]))
-        # nonzeros go column by column (column 4i+b, rows ordered by a): hess[i, a, b] at (i, b, a)
+        hess = self.ev.hess(_poses_from(arg[0], self.d))
+        # nonzeros go column by column (column di+b, rows ordered by a): hess[i, a, b] at (i, b, a)
         _write(res[0], hess.transpose(0, 2, 1))
         return 0
 
 
 class _FieldJac(_Base):
-    """(P, logits) -> J, the k x 4k block-row Jacobian of the logits."""
+    """(P, logits) -> J, the k x dk block-row Jacobian of the logits."""
 
     def __init__(self, name, ev, k, opts=None):
-        dense = ca.Sparsity.dense
-        super().__init__(name, ev, k, [dense(4, k), dense(1, k)], [_jac_sparsity(k)], opts)
+        dense, d = ca.Sparsity.dense, ev.ff.n_in
+        super().__init__(name, ev, k, [dense(d, k), dense(1, k)], [_jac_sparsity(k, d)], opts)
 
     def eval_buffer(self, arg, res):
-        # nonzero of column 4i+a is grad[i, a]: row-major flattening of (k, 4)
-        _write(res[0], self.ev.grad(_poses_from(arg[0])))
+        # nonzero of column di+a is grad[i, a]: row-major flattening of (k, d)
+        _write(res[0], self.ev.grad(_poses_from(arg[0], self.d)))
         return 0
 
     def has_jacobian(self):
@@ -172,15 +188,16 @@ class _FieldJac(_Base):
         return True
 
     def get_jac_sparsity(self, oind, iind, symmetric):
-        return _hess_sparsity(self.k) if iind == 0 else ca.Sparsity(self.k * 4 * self.k, self.k)
+        return _hess_sparsity(self.k, self.d) if iind == 0 else ca.Sparsity(self.k * self.d * self.k, self.k)
 
 
 class _FieldValue(_Base):
-    """P (4 x k) -> logits (1 x k), float64 from frozen weights."""
+    """P (d x k) -> logits (1 x k), float64 from frozen weights."""
 
-    def __init__(self, name, ev, k, opts=None):
-        dense = ca.Sparsity.dense
-        super().__init__(name, ev, k, [dense(4, k)], [dense(1, k)], opts)
+    def __init__(self, name, ev, k, opts=None, smooth_relu: float | None = None):
+        dense, d = ca.Sparsity.dense, ev.ff.n_in
+        self.smooth_relu = smooth_relu  # refresh_casadi freezes new weights the same way
+        super().__init__(name, ev, k, [dense(d, k)], [dense(1, k)], opts)
 
     def get_name_in(self, i):
         return "P"
@@ -189,7 +206,7 @@ class _FieldValue(_Base):
         return "logits"
 
     def eval_buffer(self, arg, res):
-        _write(res[0], self.ev.value(_poses_from(arg[0])))
+        _write(res[0], self.ev.value(_poses_from(arg[0], self.d)))
         return 0
 
     def has_jacobian(self):
@@ -204,7 +221,7 @@ class _FieldValue(_Base):
         return True
 
     def get_jac_sparsity(self, oind, iind, symmetric):
-        return _jac_sparsity(self.k)
+        return _jac_sparsity(self.k, self.d)
 
 
 def _pin(obj) -> None:
@@ -212,34 +229,63 @@ def _pin(obj) -> None:
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
-def _fast_function(ff: FrozenField, k: int) -> ca.Function:
-    cb = _FieldValue(FUNCTION_NAME, CachedEvaluator(ff), k)
+def _fast_function(ff: FrozenField | FrozenNetwork, k: int, name: str, smooth_relu: float | None = None):
+    cb = _FieldValue(name, CachedEvaluator(ff), k, smooth_relu=smooth_relu)
     _pin(cb)
     return cb
 
 
-FORMS: dict[str, Callable[[FrozenField, int], ca.Function]] = {
+FORMS: dict[str, Callable[..., ca.Function]] = {
     "plain": _plain_function,
     "fast": _fast_function,
 }
 
 
-def to_casadi(model: CollisionField, k: int, form: str = "fast") -> ca.Function:
-    """CasADi function ``P (4 x k) -> logits (1 x k)`` from a snapshot of the model's weights.
+def function_name(model: CollisionField | FieldNetwork) -> str:
+    """Name of the CasADi function of an export: "collision_field", or the network's ``casadi_name``."""
+    if isinstance(model, CollisionField):
+        return FUNCTION_NAME
+    return getattr(model, "casadi_name", "field_network")
+
+
+def to_casadi(
+    model: CollisionField | FieldNetwork, k: int, form: str = "fast", smooth_relu: float | None = None
+) -> ca.Function:
+    """CasADi function ``P (d x k) -> logits (1 x k)`` from a snapshot of the model's weights.
 
     Args:
-        model: the trained field; later training does not change the returned function.
+        model: the trained field (a CollisionField, d = 4, or a FieldNetwork, d = its input count);
+            later training does not change the returned function.
         k: number of poses (columns) per call; fixed because the sparsity patterns depend on it.
         form: "fast" (batched float64 callbacks, exact Jacobian and Hessian) or "plain" (MX graph).
+        smooth_relu: for a ReLU network, evaluate softplus of this beta (1 / units of the
+            pre-activation) in place of each ReLU; None exports the trained activation.
     """
     if form not in FORMS:
         raise ValueError(f"unknown form {form!r}; choose one of {sorted(FORMS)}")
     if int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer number of poses, got {k!r}")
-    return FORMS[form](freeze(model), int(k))
+    ff = freeze(model, smooth_relu)
+    if form == "fast":
+        return _fast_function(ff, int(k), function_name(model), smooth_relu)
+    return _plain_function(ff, int(k), function_name(model))
 
 
-def refresh_casadi(fun: ca.Function, model: CollisionField) -> None:
+def _same_architecture(ff, old) -> bool:
+    if type(ff) is not type(old) or ff.act.name != old.act.name or len(ff.weights) != len(old.weights):
+        return False
+    if not all(a.shape == b.shape for a, b in zip(ff.weights, old.weights, strict=True)):
+        return False
+    if isinstance(ff, FrozenNetwork):
+        return type(ff.encoding) is type(old.encoding) and ff.n_in == old.n_in
+    return (
+        (ff.fourier is None) == (old.fourier is None)
+        and (ff.fourier is None or ff.fourier.shape == old.fourier.shape)
+        and ff.dynamic == old.dynamic
+    )
+
+
+def refresh_casadi(fun: ca.Function, model: CollisionField | FieldNetwork) -> None:
     """Load the model's current weights into a fast-form export, in place.
 
     Every CasADi graph and solver instance that holds ``fun`` (and its derivative callbacks, which
@@ -249,17 +295,8 @@ def refresh_casadi(fun: ca.Function, model: CollisionField) -> None:
     """
     if not isinstance(fun, _FieldValue):
         raise ValueError("only a fast-form export (to_casadi(..., form='fast')) can be refreshed in place")
-    ff = freeze(model)
-    old = fun.ev.ff
-    same = (
-        len(ff.weights) == len(old.weights)
-        and all(a.shape == b.shape for a, b in zip(ff.weights, old.weights, strict=True))
-        and (ff.fourier is None) == (old.fourier is None)
-        and (ff.fourier is None or ff.fourier.shape == old.fourier.shape)
-        and ff.act.name == old.act.name
-        and ff.dynamic == old.dynamic
-    )
-    if not same:
+    ff = freeze(model, fun.smooth_relu)
+    if not _same_architecture(ff, fun.ev.ff):
         raise ValueError("refresh_casadi needs a model with the architecture the export was made from")
     fun.ev.set_field(ff)
 
@@ -268,90 +305,115 @@ def refresh_casadi(fun: ca.Function, model: CollisionField) -> None:
 # parity check
 
 
-def _random_poses(model: CollisionField, n: int, seed: int) -> np.ndarray:
-    """``(n, 4)`` poses uniform over the model's bounds, theta in [-2 pi, 2 pi], t over t_range."""
+def _random_poses(model: CollisionField | FieldNetwork, n: int, seed: int) -> np.ndarray:
+    """``(n, d)`` samples uniform over the model's input box.
+
+    CollisionField: its bounds, theta in [-2 pi, 2 pi], t over t_range; FieldNetwork: its
+    ``input_box()``.
+    """
     rng = np.random.default_rng(seed)
-    xmin, ymin, xmax, ymax = model.config["bounds"]
-    t0, t1 = model.config["t_range"]
-    lo = np.array([xmin, ymin, -2 * np.pi, t0])
-    hi = np.array([xmax, ymax, 2 * np.pi, t1])
-    return lo + (hi - lo) * rng.random((n, 4))
+    if isinstance(model, FieldNetwork):
+        lo, hi = model.input_box()
+    else:
+        xmin, ymin, xmax, ymax = model.config["bounds"]
+        t0, t1 = model.config["t_range"]
+        lo = np.array([xmin, ymin, -2 * np.pi, t0])
+        hi = np.array([xmax, ymax, 2 * np.pi, t1])
+    return lo + (hi - lo) * rng.random((n, lo.size))
 
 
-def _torch_reference(model: CollisionField, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Values (n,) and gradients (n, 4) of a float64 copy of the torch model (autograd)."""
+def torch_reference(model: CollisionField | FieldNetwork, smooth_relu: float | None = None):
+    """A float64 copy of ``model`` in eval mode, with the export's activation substitution."""
     ref = copy.deepcopy(model).to(torch.float64).eval()
+    ref.act = smoothed(ref.act, smooth_relu)
+    return ref
+
+
+def _torch_derivatives(ref, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Values (n,), gradients (n, d) and per-sample Hessians (n, d, d) by torch autograd.
+
+    Samples are independent, so the gradient of the summed logits is per sample, and the gradient
+    of its column a (summed) is row a of every sample's Hessian.
+    """
     p = torch.tensor(poses, dtype=torch.float64, requires_grad=True)
     out = ref(p)
-    (grad,) = torch.autograd.grad(out.sum(), p)  # poses are independent: the sum's gradient is per pose
-    return out.detach().numpy(), grad.numpy()
+    (grad,) = torch.autograd.grad(out.sum(), p, create_graph=True)
+    rows = []
+    for a in range(p.shape[1]):
+        (row,) = torch.autograd.grad(grad[:, a].sum(), p, retain_graph=True, allow_unused=True)
+        rows.append(torch.zeros_like(p) if row is None else row)
+    hess = torch.stack(rows, dim=1)
+    return out.detach().numpy(), grad.detach().numpy(), hess.detach().numpy()
 
 
-def _casadi_derivatives(fun: ca.Function, k: int, with_hess: bool) -> ca.Function:
-    """P -> (values 1 x k, Jacobian k x 4k[, Hessian of the summed logits 4k x 4k])."""
-    pmat = ca.MX.sym("P", 4, k)
+def _casadi_derivatives(fun: ca.Function, k: int, d: int) -> ca.Function:
+    """P -> (values 1 x k, Jacobian k x dk, Hessian of the summed logits dk x dk)."""
+    pmat = ca.MX.sym("P", d, k)
     out = fun(pmat)
-    outs = [out, ca.jacobian(out, pmat)]
-    if with_hess:
-        outs.append(ca.hessian(ca.sum2(out), pmat)[0])
-    return ca.Function("parity", [pmat], outs)
+    return ca.Function("parity", [pmat], [out, ca.jacobian(out, pmat), ca.hessian(ca.sum2(out), pmat)[0]])
 
 
 def check_field_parity(
-    model: CollisionField,
+    model: CollisionField | FieldNetwork,
     n: int = 1000,
     k: int = 100,
     seed: int = 0,
     tol: float = PARITY_TOL,
     functions: dict[str, ca.Function] | None = None,
+    smooth_relu: float | None = None,
 ) -> dict[str, float]:
-    """Compare torch (float64 copy, autograd) with the CasADi exports on random poses.
+    """Compare torch (float64 copy, autograd) with the CasADi exports on random samples.
 
-    Checks values and gradients of every form against torch and the fast form's Hessian blocks
-    against the plain form's (CasADi AD). ``n`` poses are drawn uniformly within the model's bounds
-    and t_range (theta over two turns), in ``ceil(n / k)`` calls of ``k`` poses.
+    Checks values, gradients and per-sample Hessian blocks of every form against torch autograd,
+    and the fast form's Hessian blocks against the plain form's (CasADi AD). ``n`` samples are
+    drawn uniformly over the model's input box (CollisionField: bounds, t_range, theta over two
+    turns; FieldNetwork: ``model.input_box()``), in ``ceil(n / k)`` calls of ``k`` samples.
 
     Args:
-        functions: exports to check instead of fresh ``to_casadi(model, k, form)`` ones, by form name
-            (lets a caller check a function it already holds).
+        functions: exports to check instead of fresh ``to_casadi(model, k, form, smooth_relu)`` ones,
+            by form name (lets a caller check a function it already holds).
+        smooth_relu: the export's ReLU substitution (see :func:`to_casadi`); torch gets the same.
 
     Returns:
-        ``{"<form>_value": max |diff|, "<form>_grad": ..., "fast_hess_vs_plain": ..., "max": ...}``.
+        ``{"<form>_value": max |diff|, "<form>_grad": ..., "<form>_hess": ..., "fast_hess_vs_plain":
+        ..., "max": ...}``.
 
     Raises:
         FieldParityError (a ValueError) if any difference exceeds ``tol``.
     """
     if n < 1 or k < 1:
         raise ValueError(f"n and k must be positive, got n={n}, k={k}")
-    funs = {form: to_casadi(model, k, form) for form in FORMS}
+    funs = {form: to_casadi(model, k, form, smooth_relu) for form in FORMS}
     funs.update(functions or {})
     unknown = set(funs) - set(FORMS)
     if unknown:
         raise ValueError(f"unknown forms {sorted(unknown)}; choose among {sorted(FORMS)}")
     n_calls = -(-n // k)
     poses = _random_poses(model, n_calls * k, seed)
-    ref_val, ref_grad = _torch_reference(model, poses)
+    d = poses.shape[1]
+    ref_val, ref_grad, ref_hess = _torch_derivatives(torch_reference(model, smooth_relu), poses)
     report: dict[str, float] = {}
-    hessians: dict[str, list[np.ndarray]] = {}
+    blocks: dict[str, list[np.ndarray]] = {}
     for form, fun in funs.items():
-        deriv = _casadi_derivatives(fun, k, with_hess="fast" in funs and "plain" in funs)
-        dv = dg = 0.0
-        hessians[form] = []
+        deriv = _casadi_derivatives(fun, k, d)
+        dv = dg = dh = 0.0
+        blocks[form] = []
         for c in range(n_calls):
             chunk = slice(c * k, (c + 1) * k)
-            res = deriv(poses[chunk].T)
-            val = np.asarray(res[0]).ravel()
-            jac = np.asarray(ca.densify(res[1]))
-            grad = np.stack([jac[i, 4 * i : 4 * i + 4] for i in range(k)])
-            dv = max(dv, float(np.max(np.abs(val - ref_val[chunk]))))
+            val, jac, hess = deriv(poses[chunk].T)
+            jac, hess = np.asarray(ca.densify(jac)), np.asarray(ca.densify(hess))
+            grad = np.stack([jac[i, d * i : d * i + d] for i in range(k)])
+            hblocks = np.stack([hess[d * i : d * i + d, d * i : d * i + d] for i in range(k)])
+            dv = max(dv, float(np.max(np.abs(np.asarray(val).ravel() - ref_val[chunk]))))
             dg = max(dg, float(np.max(np.abs(grad - ref_grad[chunk]))))
-            if len(res) > 2:
-                hessians[form].append(np.asarray(ca.densify(res[2])))
+            dh = max(dh, float(np.max(np.abs(hblocks - ref_hess[chunk]))))
+            blocks[form].append(hblocks)
         report[f"{form}_value"] = dv
         report[f"{form}_grad"] = dg
-    if hessians.get("fast") and hessians.get("plain"):
+        report[f"{form}_hess"] = dh
+    if "fast" in blocks and "plain" in blocks:
         report["fast_hess_vs_plain"] = max(
-            float(np.max(np.abs(a - b))) for a, b in zip(hessians["fast"], hessians["plain"], strict=True)
+            float(np.max(np.abs(a - b))) for a, b in zip(blocks["fast"], blocks["plain"], strict=True)
         )
     report["max"] = max(report.values())
     bad = {key: v for key, v in report.items() if key != "max" and not v <= tol}

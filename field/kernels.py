@@ -1,12 +1,13 @@
-"""Hand-batched float64 passes of a frozen field: value, gradient and per-pose 4 x 4 Hessian.
+"""Hand-batched float64 passes of a frozen field: value, gradient and per-sample d x d Hessian.
 
-These are the fast export's numerics. Each pose's logit depends only on its own 4 inputs, so the
-gradient is one 4-vector per pose and the Hessian one 4 x 4 block per pose. Everything is written
-as batched products over all K poses at once:
+These are the fast export's numerics. Each sample's logit depends only on its own d inputs (4 for
+the per-plan :class:`CollisionField`'s pose, 7 for the pair field, 3 for the map field), so the
+gradient is one d-vector per sample and the Hessian one d x d block per sample. Everything is
+written as batched products over all K samples at once:
 
 - forward: ``a_l = h_{l-1} W_l^T + b_l``, ``h_l = s(a_l)``;
 - reverse: ``da_l = s'(a_l) * dh_l``, ``dh_{l-1} = da_l W_l``;
-- Hessian: forward tangents ``Ta_l`` of the pre-activations along the 4 pose directions, then
+- Hessian: forward tangents ``Ta_l`` of the pre-activations along the d input directions, then
   ``sum_l Ta_l diag(s''(a_l) * dh_l) Ta_l^T`` plus the encoding's own curvature contracted with the
   feature adjoint ``dz`` (see :func:`_network_curvature`).
 
@@ -22,8 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from field.activations import Activation
+from field.activations import Activation, smoothed
+from field.encodings import FrozenEncoding
 from field.model import CollisionField
+from field.network import FieldNetwork
 
 
 def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -32,7 +35,7 @@ def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _bmm(t: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(K, 4, n) @ (n, m) -> (K, 4, m)`` as one matrix product."""
+    """``(K, d, n) @ (n, m) -> (K, d, m)`` as one matrix product."""
     k, d, n = t.shape
     return _mm(t.reshape(k * d, n), b).reshape(k, d, -1)
 
@@ -66,25 +69,75 @@ class FrozenField:
         cols = (0, 1, 3)[: self.fourier.shape[1]]
         return [(c, self.fourier[:, j] * self.scale[j]) for j, c in enumerate(cols)]
 
+    n_in = 4
 
-def freeze(model: CollisionField) -> FrozenField:
-    """Copy the model's parameters into a float64 :class:`FrozenField`."""
+    def encode(self, p: np.ndarray, with_jac: bool):
+        return _encode(self, p, with_jac)
 
-    def f64(t):
-        return np.array(t.detach().cpu().numpy(), dtype=np.float64)
+    def curvature(self, dz: np.ndarray, pieces) -> np.ndarray:
+        return _encoding_curvature(self, dz, pieces)
 
-    weights = tuple(f64(lin.weight) for lin in model.layers)
+
+@dataclass(frozen=True)
+class FrozenNetwork:
+    """float64 copy of a :class:`field.network.FieldNetwork`: its frozen encoding and MLP weights."""
+
+    act: Activation
+    encoding: FrozenEncoding
+    weights: tuple[np.ndarray, ...]  # each (out, in)
+    weights_t: tuple[np.ndarray, ...]  # each (in, out), contiguous
+    biases: tuple[np.ndarray, ...]
+    w_out: np.ndarray
+    b_out: float
+
+    @property
+    def n_in(self) -> int:
+        return self.encoding.n_in
+
+    def encode(self, x: np.ndarray, with_jac: bool):
+        return self.encoding.encode(x, with_jac)
+
+    def curvature(self, dz: np.ndarray, pieces) -> np.ndarray:
+        return self.encoding.curvature(dz, pieces)
+
+
+def _f64(t) -> np.ndarray:
+    return np.array(t.detach().cpu().numpy(), dtype=np.float64)
+
+
+def freeze(
+    model: CollisionField | FieldNetwork, smooth_relu: float | None = None
+) -> FrozenField | FrozenNetwork:
+    """Copy the model's parameters into a float64 :class:`FrozenField` / :class:`FrozenNetwork`.
+
+    ``smooth_relu``: evaluate a ReLU network with softplus of this beta instead (see
+    :func:`field.activations.smoothed`); None keeps the trained activation.
+    """
+    act = smoothed(model.act, smooth_relu)
+    weights = tuple(_f64(lin.weight) for lin in model.layers)
+    if isinstance(model, FieldNetwork):
+        return FrozenNetwork(
+            act=act,
+            encoding=model.encoding.freeze(),
+            weights=weights,
+            weights_t=tuple(np.ascontiguousarray(w.T) for w in weights),
+            biases=tuple(_f64(lin.bias) for lin in model.layers),
+            w_out=_f64(model.out.weight[0]),
+            b_out=float(model.out.bias.detach()[0]),
+        )
+    if not isinstance(model, CollisionField):
+        raise TypeError(f"model must be a CollisionField or FieldNetwork, got {type(model).__name__}")
     return FrozenField(
-        act=model.act,
+        act=act,
         centre=tuple(float(c) for c in model.centre),
         scale=tuple(float(s) for s in model.scale),
         dynamic=model.dynamic,
-        harmonics=f64(model.harmonics),
-        fourier=None if model.fourier is None else f64(model.fourier.weight),
+        harmonics=_f64(model.harmonics),
+        fourier=None if model.fourier is None else _f64(model.fourier.weight),
         weights=weights,
         weights_t=tuple(np.ascontiguousarray(w.T) for w in weights),
-        biases=tuple(f64(lin.bias) for lin in model.layers),
-        w_out=f64(model.out.weight[0]),
+        biases=tuple(_f64(lin.bias) for lin in model.layers),
+        w_out=_f64(model.out.weight[0]),
         b_out=float(model.out.bias.detach()[0]),
     )
 
@@ -151,8 +204,8 @@ class FirstOrder:
     """Value, gradient and what the second-order pass reuses, for one batch of poses."""
 
     value: np.ndarray  # (K,)
-    grad: np.ndarray  # (K, 4)
-    tz: np.ndarray  # (K, 4, nz) input tangents of the features
+    grad: np.ndarray  # (K, d)
+    tz: np.ndarray  # (K, d, nz) input tangents of the features
     pieces: tuple  # encoding terms for its curvature
     dz: np.ndarray  # (K, nz) adjoint of the features
     d1s: tuple[np.ndarray, ...]  # s'(a_l), each (K, n_l)
@@ -160,10 +213,11 @@ class FirstOrder:
     dhs: tuple[np.ndarray, ...]  # adjoint of each layer's output
 
 
-def _as_poses(poses) -> np.ndarray:
+def _as_poses(poses, d: int = 4) -> np.ndarray:
     p = np.asarray(poses, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 4:
-        raise ValueError(f"poses must have shape (K, 4) with columns x, y, theta, t; got {p.shape}")
+    if p.ndim != 2 or p.shape[1] != d:
+        what = "x, y, theta, t" if d == 4 else f"{d} inputs"
+        raise ValueError(f"poses must have shape (K, {d}) with columns {what}; got {p.shape}")
     return p
 
 
@@ -178,7 +232,7 @@ class Forward:
 
 def forward(ff: FrozenField, poses) -> Forward:
     """Forward pass keeping s'(a_l) and s''(a_l) for the derivative passes."""
-    h, _, _ = _encode(ff, _as_poses(poses), with_jac=False)
+    h, _, _ = ff.encode(_as_poses(poses, ff.n_in), with_jac=False)
     d1s, d2s = [], []
     for wt, b in zip(ff.weights_t, ff.biases, strict=True):
         a = _mm(h, wt)
@@ -190,8 +244,8 @@ def forward(ff: FrozenField, poses) -> Forward:
 
 
 def field_value(ff: FrozenField, poses) -> np.ndarray:
-    """``(K,)`` logits at ``(K, 4)`` poses; the activations' derivatives are not computed."""
-    h, _, _ = _encode(ff, _as_poses(poses), with_jac=False)
+    """``(K,)`` logits at ``(K, d)`` inputs; the activations' derivatives are not computed."""
+    h, _, _ = ff.encode(_as_poses(poses, ff.n_in), with_jac=False)
     for wt, b in zip(ff.weights_t, ff.biases, strict=True):
         a = _mm(h, wt)
         a += b
@@ -201,10 +255,10 @@ def field_value(ff: FrozenField, poses) -> np.ndarray:
 
 def first_order(ff: FrozenField, poses, fwd: Forward | None = None) -> FirstOrder:
     """Batched reverse pass (after :func:`forward`, reused when given for the same poses)."""
-    p = _as_poses(poses)
+    p = _as_poses(poses, ff.n_in)
     if fwd is None:
         fwd = forward(ff, p)
-    _, tz, pieces = _encode(ff, p, with_jac=True)
+    _, tz, pieces = ff.encode(p, with_jac=True)
     dh = np.broadcast_to(ff.w_out, (p.shape[0], ff.w_out.shape[0]))
     dhs = []
     for w, d1 in zip(reversed(ff.weights), reversed(fwd.d1s), strict=True):
@@ -216,18 +270,18 @@ def first_order(ff: FrozenField, poses, fwd: Forward | None = None) -> FirstOrde
 
 
 def second_order(ff: FrozenField, fo: FirstOrder) -> np.ndarray:
-    """``(K, 4, 4)`` per-pose Hessian blocks from a :class:`FirstOrder` of the same poses."""
-    hess = _encoding_curvature(ff, fo.dz, fo.pieces)
+    """``(K, d, d)`` per-sample Hessian blocks from a :class:`FirstOrder` of the same samples."""
+    hess = ff.curvature(fo.dz, fo.pieces)
     if not ff.act.zero_curvature:
         hess += _network_curvature(ff, fo.tz, fo.d1s, fo.d2s, fo.dhs)
     return hess
 
 
 def evaluate(ff: FrozenField, poses, order: int = 0):
-    """Logits and derivatives of a frozen field at ``(K, 4)`` poses, float64.
+    """Logits and derivatives of a frozen field at ``(K, d)`` inputs (poses for d = 4), float64.
 
-    Returns ``(value (K,),)`` for order 0, ``(value, grad (K, 4))`` for 1 and
-    ``(value, grad, hess (K, 4, 4))`` for 2, all numpy float64.
+    Returns ``(value (K,),)`` for order 0, ``(value, grad (K, d))`` for 1 and
+    ``(value, grad, hess (K, d, d))`` for 2, all numpy float64.
     """
     if order not in (0, 1, 2):
         raise ValueError(f"order must be 0, 1 or 2, got {order}")
@@ -283,16 +337,16 @@ class CachedEvaluator:
 
 
 def _network_curvature(ff, tz, d1s, d2s, dhs) -> np.ndarray:
-    """The network's own second-order part of the per-pose Hessian, (K, 4, 4).
+    """The network's own second-order part of the per-sample Hessian, (K, d, d).
 
     For an MLP the Hessian of the output with respect to its input is exactly
     ``sum_l Ja_l^T diag(s''(a_l) * dh_l) Ja_l`` with ``Ja_l`` the Jacobian of layer l's
-    pre-activation (the linear maps contribute no curvature). With the 4 pose directions as
+    pre-activation (the linear maps contribute no curvature). With the d input directions as
     forward tangents ``Ta_l = Ja_l Jz`` this needs only the forward tangent products, half the
     work of forward-over-reverse.
     """
-    ta = _bmm(tz, ff.weights_t[0])  # (K, 4, n1)
-    hess = np.zeros((tz.shape[0], 4, 4))
+    ta = _bmm(tz, ff.weights_t[0])  # (K, d, n1)
+    hess = np.zeros((tz.shape[0], tz.shape[1], tz.shape[1]))
     for i, d1 in enumerate(d1s):
         c = d2s[i] * dhs[i]
         hess += np.matmul(ta * c[:, None, :], ta.transpose(0, 2, 1))

@@ -1,0 +1,241 @@
+"""Second-order forward-mode jets in numpy, and one small op namespace per backend.
+
+An input encoding written once against an :class:`Ops` namespace runs on three backends:
+
+- torch (training): values ``(K, n)`` tensors;
+- :class:`Jet` (the fast export's numerics): value ``(K, n)``, gradient ``(K, n, d)`` and Hessian
+  ``(K, n, d, d)`` of every feature with respect to the ``d`` inputs of its sample, float64;
+- CasADi (the plain export): one sample at a time, values ``(n x 1)`` MX column vectors.
+
+Samples never mix, so a jet's derivatives are per sample. Constants broadcast along the feature
+axis: a ``(K, 1)`` value times a constant row of length n gives ``(K, n)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import casadi as ca
+import numpy as np
+import torch
+
+
+class Jet:
+    """Value, gradient and Hessian of ``n`` features of each of ``K`` samples (``d`` inputs)."""
+
+    __slots__ = ("v", "g", "h")
+    __array_priority__ = 100  # numpy arrays on the left defer to Jet's reflected operators
+
+    def __init__(self, v: np.ndarray, g: np.ndarray, h: np.ndarray):
+        self.v, self.g, self.h = v, g, h
+
+    @staticmethod
+    def variable(x: np.ndarray, i: int) -> Jet:
+        """Input column ``i`` of ``x (K, d)`` as a ``(K, 1)`` jet."""
+        k, d = x.shape
+        g = np.zeros((k, 1, d))
+        g[:, 0, i] = 1.0
+        return Jet(x[:, i : i + 1].copy(), g, np.zeros((k, 1, d, d)))
+
+    # -- arithmetic ---------------------------------------------------------------------------
+    def __add__(self, o):
+        if isinstance(o, Jet):
+            return Jet(self.v + o.v, self.g + o.g, self.h + o.h)
+        return Jet(
+            self.v + o, np.broadcast_to(self.g, self._gshape(o)), np.broadcast_to(self.h, self._hshape(o))
+        )
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Jet(-self.v, -self.g, -self.h)
+
+    def __sub__(self, o):
+        return self + (-o)
+
+    def __rsub__(self, o):
+        return (-self) + o
+
+    def __mul__(self, o):
+        if isinstance(o, Jet):
+            ga, gb = self.g, o.g
+            cross = ga[..., :, None] * gb[..., None, :]
+            h = (
+                self.h * o.v[..., None, None]
+                + o.h * self.v[..., None, None]
+                + cross
+                + np.swapaxes(cross, -1, -2)
+            )
+            return Jet(self.v * o.v, ga * o.v[..., None] + gb * self.v[..., None], h)
+        c = np.asarray(o, dtype=np.float64)
+        return Jet(self.v * c, self.g * c[..., None], self.h * c[..., None, None])
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o):
+        if isinstance(o, Jet):
+            return self * o.apply(lambda y: (1 / y, -1 / y**2, 2 / y**3))
+        return self * (1.0 / np.asarray(o, dtype=np.float64))
+
+    def _gshape(self, o):
+        return np.broadcast_shapes(self.v.shape, np.shape(o)) + self.g.shape[-1:]
+
+    def _hshape(self, o):
+        return np.broadcast_shapes(self.v.shape, np.shape(o)) + self.h.shape[-2:]
+
+    # -- element-wise functions ---------------------------------------------------------------
+    def apply(self, fn) -> Jet:
+        """``f`` applied element-wise; ``fn(v) -> (f(v), f'(v), f''(v))``."""
+        f0, f1, f2 = fn(self.v)
+        g = self.g * f1[..., None]
+        h = self.h * f1[..., None, None] + (f2[..., None, None] * self.g[..., :, None]) * self.g[..., None, :]
+        return Jet(f0, g, h)
+
+    def linear(self, w: np.ndarray) -> Jet:
+        """Per-sample ``w @ features`` for ``w (m, n)``: a ``(K, m)`` jet."""
+        return Jet(self.v @ w.T, np.einsum("knd,mn->kmd", self.g, w), np.einsum("knab,mn->kmab", self.h, w))
+
+
+def _sin(v):
+    s = np.sin(v)
+    return s, np.cos(v), -s
+
+
+def _cos(v):
+    c = np.cos(v)
+    return c, -np.sin(v), -c
+
+
+def _tanh(v):
+    t = np.tanh(v)
+    d1 = 1 - t * t
+    return t, d1, -2 * t * d1
+
+
+def _sqrt(v):
+    r = np.sqrt(v)
+    return r, 0.5 / r, -0.25 / (r * v)
+
+
+class Ops:
+    """The operations an encoding may use; one subclass per backend."""
+
+    def col(self, x, i: int):
+        raise NotImplementedError
+
+    def const(self, values: Sequence[float] | np.ndarray):
+        raise NotImplementedError
+
+    def cat(self, parts: list):
+        raise NotImplementedError
+
+    def linear(self, x, w: np.ndarray | torch.Tensor):
+        raise NotImplementedError
+
+    def sin(self, x):
+        raise NotImplementedError
+
+    def cos(self, x):
+        raise NotImplementedError
+
+    def tanh(self, x):
+        raise NotImplementedError
+
+    def sqrt(self, x):
+        raise NotImplementedError
+
+
+class TorchOps(Ops):
+    """Batched torch tensors ``(K, n)``; ``dtype`` of the constants (the model's)."""
+
+    def __init__(self, dtype: torch.dtype):
+        self.dtype = dtype
+
+    def col(self, x, i):
+        return x[:, i : i + 1]
+
+    def const(self, values):
+        return torch.as_tensor(np.asarray(values, dtype=np.float64), dtype=self.dtype).reshape(1, -1)
+
+    def cat(self, parts):
+        return torch.cat(parts, dim=1)
+
+    def linear(self, x, w):
+        return x @ w.T
+
+    def sin(self, x):
+        return torch.sin(x)
+
+    def cos(self, x):
+        return torch.cos(x)
+
+    def tanh(self, x):
+        return torch.tanh(x)
+
+    def sqrt(self, x):
+        return torch.sqrt(x)
+
+
+class JetOps(Ops):
+    """Batched float64 jets (see :class:`Jet`)."""
+
+    def col(self, x, i):
+        return x[i]
+
+    def const(self, values):
+        return np.asarray(values, dtype=np.float64).reshape(1, -1)
+
+    def cat(self, parts):
+        return Jet(
+            np.concatenate([p.v for p in parts], axis=1),
+            np.concatenate([p.g for p in parts], axis=1),
+            np.concatenate([p.h for p in parts], axis=1),
+        )
+
+    def linear(self, x, w):
+        return x.linear(np.asarray(w, dtype=np.float64))
+
+    def sin(self, x):
+        return x.apply(_sin)
+
+    def cos(self, x):
+        return x.apply(_cos)
+
+    def tanh(self, x):
+        return x.apply(_tanh)
+
+    def sqrt(self, x):
+        return x.apply(_sqrt)
+
+
+class CasadiOps(Ops):
+    """One sample: a ``(d x 1)`` MX input, ``(n x 1)`` MX features."""
+
+    def col(self, x, i):
+        return x[i]
+
+    def const(self, values):
+        return ca.DM(np.asarray(values, dtype=np.float64).reshape(-1, 1))
+
+    def cat(self, parts):
+        return ca.vertcat(*parts)
+
+    def linear(self, x, w):
+        return ca.mtimes(ca.DM(np.asarray(w, dtype=np.float64)), x)
+
+    def sin(self, x):
+        return ca.sin(x)
+
+    def cos(self, x):
+        return ca.cos(x)
+
+    def tanh(self, x):
+        return ca.tanh(x)
+
+    def sqrt(self, x):
+        return ca.sqrt(x)
+
+
+def jet_inputs(x: np.ndarray) -> list[Jet]:
+    """The columns of ``x (K, d)`` as jets for :class:`JetOps` (``ops.col(inputs, i)``)."""
+    return [Jet.variable(x, i) for i in range(x.shape[1])]
