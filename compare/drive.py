@@ -1,7 +1,7 @@
 """Driving the plans in the harness: per-run drive metrics, stiffness sweeps, Fig. 4 and Fig. 6 figures.
 
 The paper drove its plans in BeamNG.tech (commercial, not runnable here); these use the kinematic
-simulation of :mod:`dnfomp_nlp.sim` instead, which the figure titles say.
+simulation of :mod:`compare.sim` instead, which the figure titles say.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dnfomp_nlp.sim import (
+from compare.sim import (
     COMFORT_ZONES,
     PAPER_COMFORT_BOUND,
     STIFFNESS_LEVELS,
@@ -52,12 +52,12 @@ def drive_run(
 ) -> tuple[DriveResult, dict]:
     """Drive one run's planned trajectory; returns (drive, JSON-ready metrics).
 
-    Metric keys: those of :func:`dnfomp_nlp.sim.drive_metrics` (max_accel, max_braking,
+    Metric keys: those of :func:`compare.sim.drive_metrics` (max_accel, max_braking,
     max_abs_lateral, max_resultant, share_resultant_below_3p5, share_longitudinal_below_3p5,
     zone_comfort/normal/aggressive, style_light_rail_transit/defensive/assertive,
     max_following_error, mean_following_error, max_jerk, stiffness, duration) plus collision_free,
     min_clearance_moving (m) and first_collision (dict or None) of the driven path. ``vehicle`` /
-    ``follower``: None takes the defaults of :mod:`dnfomp_nlp.sim`.
+    ``follower``: None takes the defaults of :mod:`compare.sim`.
     """
     drive, metrics = drive_plan(scenario, traj, stiffness=stiffness, vehicle=vehicle or VehicleParams(),
                                 follower=follower or FollowerConfig())
@@ -143,7 +143,7 @@ def plot_acceleration_distribution(
     ax.set_title(f"{heading}\n(kinematic bicycle simulation, not BeamNG)")
     ax.grid(True, lw=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, markerscale=3, borderaxespad=0)
-    fig.text(0.01, 0.01, "zone bounds other than 3.5 m/s$^2$ are assumptions (see dnfomp_nlp.sim)",
+    fig.text(0.01, 0.01, "zone bounds other than 3.5 m/s$^2$ are assumptions (see compare.sim)",
              fontsize=7, color="0.4")
     fig.tight_layout()
     return _save(fig, path)

@@ -5,7 +5,7 @@
 
 The plan is a run's trajectory from a ``results.json`` written by ``compare.run`` (the first
 collision-free run of ``--method`` / ``--seed`` when given, else the first run with a trajectory).
-Without ``--plan`` the A* path of the scenario is re-timed with :func:`dnfomp_nlp.sim.retime`
+Without ``--plan`` the A* path of the scenario is re-timed with :func:`compare.sim.retime`
 (start and stop at rest, comfortable accelerations): that plan is no planner's output and every
 printout and figure says so. Prints a table per stiffness and writes ``stiffness.png`` and
 ``stiffness.json`` into ``--out``. Bad input: one line on stderr, exit code 2.
@@ -90,7 +90,7 @@ def _scenario(name_or_path, fallback: dict | None):
 
 def resolve_plan(args) -> tuple[object, object, str]:
     """(scenario, Trajectory, label) from the command-line arguments."""
-    from dnfomp_nlp.sim import retime
+    from compare.sim import retime
     from dnfomp_nlp.trajectory import Trajectory
 
     if args.plan is None:

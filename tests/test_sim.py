@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from dnfomp_nlp import sim
-from dnfomp_nlp.sim import (
+from compare import sim
+from compare.sim import (
     CONTROL_STIFFNESS,
     STIFFNESS_LEVELS,
     FollowerConfig,
