@@ -24,9 +24,11 @@ of the same merit. Multipliers are OSQP's duals in CasADi's sign convention
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import casadi as ca
@@ -375,18 +377,18 @@ class QpWorkspace:
 
     def _run(self, x0: np.ndarray, y0: np.ndarray) -> QpResult:
         self.solver.warm_start(x=x0, y=y0)
-        res = self.solver.solve(raise_error=False)
-        out = QpResult(np.array(res.x), np.array(res.y), str(res.info.status), int(res.info.iter), False)
+        res = osqp_solve(self.solver)
+        out = QpResult(res.x, res.y, str(res.info.status), int(res.info.iter), False)
         c = self.config
         polish_failed = c.osqp_polishing and res.info.status_polish != 1
         if polish_failed and not out.infeasible and c.osqp_eps_refine < c.osqp_eps_abs:
             self.solver.update_settings(eps_abs=c.osqp_eps_refine, eps_rel=c.osqp_eps_refine)
             x0, y0 = (out.x, out.y) if out.usable else (x0, y0)
             self.solver.warm_start(x=x0, y=y0)
-            res = self.solver.solve(raise_error=False)
+            res = osqp_solve(self.solver)
             self.solver.update_settings(eps_abs=c.osqp_eps_abs, eps_rel=c.osqp_eps_rel)
             iters = out.iters + int(res.info.iter)
-            out = QpResult(np.array(res.x), np.array(res.y), str(res.info.status), iters, True)
+            out = QpResult(res.x, res.y, str(res.info.status), iters, True)
         return out
 
     def solve(self, hess_nz: np.ndarray, diag: float, jac_nz: np.ndarray, grad: np.ndarray, lower: np.ndarray,
@@ -413,10 +415,55 @@ class QpWorkspace:
         return self._run(x0, y0)
 
 
-def osqp_settings(config: SqpConfig) -> dict[str, Any]:
-    return dict(eps_abs=config.osqp_eps_abs, eps_rel=config.osqp_eps_rel, polishing=config.osqp_polishing,
-                warm_starting=config.osqp_warm_starting, adaptive_rho=config.osqp_adaptive_rho,
-                max_iter=config.osqp_max_iter, verbose=config.osqp_verbose)
+@dataclass(frozen=True)
+class OsqpApi:
+    """How one OSQP release spells what this module uses; OSQP 1.0 renamed settings and solve's options.
+
+    polishing, warm_starting: the setup keywords of those settings ("polish" / "warm_start" in 0.6,
+    "polishing" / "warm_starting" from 1.0, where the old names are deprecated). solve_kwargs: keyword
+    arguments of ``OSQP.solve`` (1.x: ``raise_error=False``, so a QP that is not solved returns its
+    status instead of raising and no deprecation warning is printed; 0.6 takes none and never raises).
+    """
+
+    version: tuple[int, int]
+    polishing: str
+    warm_starting: str
+    solve_kwargs: tuple[tuple[str, Any], ...]
+
+
+def osqp_api(version: str) -> OsqpApi:
+    """The OsqpApi of OSQP ``version`` (a version string such as "0.6.7.post3" or "1.1.3")."""
+    m = re.match(r"(\d+)\.(\d+)", str(version))
+    if m is None:
+        raise ValueError(f"version must be an OSQP version string like '1.1.3', got {version!r}")
+    major, minor = int(m.group(1)), int(m.group(2))
+    if (major, minor) < (0, 6):
+        raise ValueError(f"OSQP {version} is too old: this solver needs osqp >= 0.6.3")
+    if major == 0:
+        return OsqpApi((major, minor), "polish", "warm_start", ())
+    return OsqpApi((major, minor), "polishing", "warm_starting", (("raise_error", False),))
+
+
+#: the installed OSQP's spelling, detected once at import
+OSQP_API = osqp_api(osqp.__version__)
+
+
+def osqp_settings(config: SqpConfig, api: OsqpApi = OSQP_API) -> dict[str, Any]:
+    """Setup keywords of OSQP (spelled for ``api``, the installed release by default) from ``config``."""
+    return {"eps_abs": config.osqp_eps_abs, "eps_rel": config.osqp_eps_rel,
+            api.polishing: config.osqp_polishing, api.warm_starting: config.osqp_warm_starting,
+            "adaptive_rho": config.osqp_adaptive_rho, "max_iter": config.osqp_max_iter,
+            "verbose": config.osqp_verbose}
+
+
+def osqp_solve(solver: osqp.OSQP, api: OsqpApi = OSQP_API) -> SimpleNamespace:
+    """``solver.solve()`` with ``api``'s options; x and y as float arrays (NaN where OSQP has no value).
+
+    OSQP 0.6 returns object arrays of None for an infeasible QP, 1.x returns numbers (certificates or
+    the last iterate); float arrays make ``QpResult.usable``'s finiteness test valid for both.
+    """
+    res = solver.solve(**dict(api.solve_kwargs))
+    return SimpleNamespace(x=np.asarray(res.x, dtype=float), y=np.asarray(res.y, dtype=float), info=res.info)
 
 
 def _exact_hessian_fn(nlp: Any) -> ca.Function:
