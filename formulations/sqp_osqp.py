@@ -71,7 +71,7 @@ class SqpConfig:
     """
 
     max_iter: int = 200
-    max_seconds: float = float("inf")
+    max_seconds: float = 10.0
     tol_stationarity: float = 1e-6
     tol_primal: float = 1e-8
     tol_complementarity: float = 1e-6
@@ -93,8 +93,8 @@ class SqpConfig:
     elastic_penalty_min: float = 10.0
     elastic_penalty_increase: float = 10.0
     elastic_max_increases: int = 4
-    osqp_eps_abs: float = 1e-3
-    osqp_eps_rel: float = 1e-3
+    osqp_eps_abs: float = 1e-5
+    osqp_eps_rel: float = 1e-5
     osqp_eps_refine: float = 1e-7
     osqp_polishing: bool = True
     osqp_warm_starting: bool = True
