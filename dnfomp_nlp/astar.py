@@ -30,23 +30,54 @@ def free_grid(scenario, resolution: float = 0.5, inflation: float = 1.45):
     """Inflated occupancy: a cell is free when a disc of radius ``inflation`` (m) at its centre
     lies in free space.
 
-    Returns ``(free (nx, ny) bool, xs (nx,), ys (ny,))`` with the cell centres in m.
+    Returns ``(free (nx, ny) bool, xs (nx,), ys (ny,))`` with the cell centres in m. Where the
+    collision test's distance grid (``dnfomp_nlp.geometry``, cached per map) has nodes ``resolution``
+    apart and reaches ``inflation``, its nodes are the cell centres (the same exact distances,
+    computed once for both); otherwise the distances are computed here.
     """
     if not (resolution > 0 and math.isfinite(resolution)):
         raise ValueError(f"resolution must be a positive number of metres, got {resolution}")
     xmin, ymin, xmax, ymax = scenario.bounds
+    if math.floor((xmax - xmin) / resolution) < 2 or math.floor((ymax - ymin) / resolution) < 2:
+        raise ValueError(f"resolution {resolution} m is too coarse for bounds {list(scenario.bounds)}")
+    need = float(inflation)
+    shared = _shared_nodes(scenario, resolution, need)
+    if shared is not None:
+        return shared
     nx = int(math.floor((xmax - xmin) / resolution))
     ny = int(math.floor((ymax - ymin) / resolution))
-    if nx < 2 or ny < 2:
-        raise ValueError(f"resolution {resolution} m is too coarse for bounds {list(scenario.bounds)}")
     xs = xmin + (np.arange(nx) + 0.5) * resolution
     ys = ymin + (np.arange(ny) + 0.5) * resolution
-    need = float(inflation)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     edge = np.minimum.reduce([gx - xmin, xmax - gx, gy - ymin, ymax - gy])
     free = edge > need
     for region in _static(scenario).regions:
         free &= _truncated_sdf(region.geom, xs, ys, cutoff=need + 1.0) > need
+    return free, xs, ys
+
+
+def _shared_nodes(scenario, resolution: float, need: float):
+    """``free_grid`` on the nodes of geometry's distance grids inside the bounds, or None when those
+    grids are spaced differently or truncated below ``need``."""
+    geo = _static(scenario)
+    grids = [geo.grid_for(region) for region in geo.regions]
+    if not grids or abs(grids[0].h - resolution) > 1e-9:
+        return None
+    xmin, ymin, xmax, ymax = scenario.bounds
+    g = grids[0]
+    xs_all = g.x0 + g.h * np.arange(g.sd.shape[0])
+    ys_all = g.y0 + g.h * np.arange(g.sd.shape[1])
+    ii = np.flatnonzero((xs_all > xmin) & (xs_all < xmax))
+    jj = np.flatnonzero((ys_all > ymin) & (ys_all < ymax))
+    xs, ys = xs_all[ii], ys_all[jj]
+    edge = np.minimum(np.minimum(xs - xmin, xmax - xs)[:, None], np.minimum(ys - ymin, ymax - ys)[None, :])
+    free = edge > need
+    for grid in grids:
+        sd = grid.sd[ii[0]:ii[-1] + 1, jj[0]:jj[-1] + 1]
+        # the grid stores distances clipped at its cutoff: it cannot tell "far enough" beyond it
+        if need >= float(np.max(np.abs(grid.sd))) - 1e-6:
+            return None
+        free &= sd > need
     return free, xs, ys
 
 
@@ -108,15 +139,27 @@ def _segment_free(free, xs, ys, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return free[i, j].all(axis=1)
 
 
-def _shortcut(points: np.ndarray, free, xs, ys, window: int = 600) -> np.ndarray:
-    """Greedy line-of-sight simplification: from each kept point jump to the furthest visible one."""
+def _shortcut(points: np.ndarray, free, xs, ys, window: int = 600, stride: int = 8) -> np.ndarray:
+    """Greedy line-of-sight simplification: from each kept point jump to the furthest visible one.
+
+    Candidates are tested coarse to fine (every ``stride``-th point first, then the points up to
+    the next coarse one past the furthest visible), which finds the same jump wherever visibility
+    does not come back after a blocked stretch shorter than ``stride`` points, at an eighth of
+    the cost of testing all of them."""
     keep = [0]
     a = 0
     n = points.shape[0]
     while a < n - 1:
-        cand = np.arange(a + 1, min(n, a + 1 + window))
-        vis = _segment_free(free, xs, ys, points[a], points[cand])
-        nxt = int(cand[np.flatnonzero(vis)[-1]]) if vis.any() else a + 1
+        end = min(n, a + 1 + window)
+        coarse = np.unique(np.concatenate([np.arange(a + 1, end, stride), [end - 1]]))
+        vis = _segment_free(free, xs, ys, points[a], points[coarse])
+        base = int(coarse[np.flatnonzero(vis)[-1]]) if vis.any() else a + 1
+        fine = np.arange(base + 1, min(end, base + stride))
+        nxt = base
+        if fine.size:
+            vis = _segment_free(free, xs, ys, points[a], points[fine])
+            if vis.any():
+                nxt = int(fine[np.flatnonzero(vis)[-1]])
         keep.append(nxt)
         a = nxt
     return points[keep]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -154,6 +155,15 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
 
 
 # ----------------------------------------------------------------------------- random cities
+#: the path's direction within the first / last ``_AGREE_SPAN`` m may differ from the start / goal
+#: heading by at most ``_AGREE_ANGLE`` (a turn at an intersection, not a U-turn in place)
+_AGREE_SPAN = 20.0  # m
+_AGREE_ANGLE = math.radians(75.0)
+#: keep start and goal this far (m, along the road) from the edge of a crossing road
+_CLEAR_OF_CROSSING = 8.0
+_SPEED_FACTORS = (0.6, 0.75, 1.3)
+
+
 def _random_roads(rng: np.random.Generator, lo: float, hi: float) -> list[float]:
     """Road centre lines with blocks of 40-90 m between them."""
     roads = [lo + rng.uniform(15.0, 45.0)]
@@ -164,48 +174,80 @@ def _random_roads(rng: np.random.Generator, lo: float, hi: float) -> list[float]
         roads.append(nxt)
 
 
-def _lane_pose(rng, road_x, road_y, bounds):
-    """A random pose in a lane centre of a random road, heading along the lane."""
+@dataclass(frozen=True)
+class _RoadPoint:
+    """A point on a road's centre line: ``vertical`` roads run north-south at x = ``centre``;
+    ``along`` is the coordinate along the road (y for a vertical road, x otherwise), m."""
+
+    vertical: bool
+    centre: float
+    along: float
+
+    def lane_pose(self, direction: float) -> tuple[float, float, float]:
+        """The lane-centre pose driving ``direction`` (+1 north / east, -1 south / west) along the road;
+        right-hand traffic: the lane is right of the centre line."""
+        if self.vertical:
+            return self.centre + direction * LANE_OFFSET, self.along, math.pi / 2 * direction
+        return self.along, self.centre - direction * LANE_OFFSET, 0.0 if direction > 0 else math.pi
+
+    def unit(self) -> np.ndarray:
+        return np.array([0.0, 1.0]) if self.vertical else np.array([1.0, 0.0])
+
+    def xy(self) -> np.ndarray:
+        return np.array([self.centre, self.along]) if self.vertical else np.array([self.along, self.centre])
+
+
+def _road_point(rng, road_x, road_y, bounds) -> _RoadPoint | None:
+    """A random centre-line point away from intersections (None when the draw lands in one)."""
     xmin, ymin, xmax, ymax = bounds
-    if rng.random() < 0.5:
-        c = float(rng.choice(road_x))
-        sign = rng.choice([-1.0, 1.0])
-        # driving north (+y) keeps right = east of the centre line
-        return c + sign * LANE_OFFSET, float(rng.uniform(ymin + 10, ymax - 10)), math.pi / 2 * sign
-    c = float(rng.choice(road_y))
-    sign = rng.choice([-1.0, 1.0])
-    heading = 0.0 if sign > 0 else math.pi
-    return float(rng.uniform(xmin + 10, xmax - 10)), c - sign * LANE_OFFSET, heading
+    vertical = bool(rng.random() < 0.5)
+    centre = float(rng.choice(road_x if vertical else road_y))
+    lo, hi = (ymin, ymax) if vertical else (xmin, xmax)
+    along = float(rng.uniform(lo + 10.0, hi - 10.0))
+    crossing = road_y if vertical else road_x
+    if any(abs(along - c) < ROAD_WIDTH / 2 + _CLEAR_OF_CROSSING for c in crossing):
+        return None
+    return _RoadPoint(vertical, centre, along)
 
 
-def _try_random_city(seed: int) -> Scenario | None:
-    from dnfomp_nlp.astar import astar_trajectory
-    from dnfomp_nlp.geometry import check_scenario, check_trajectory
+def _direction_at(route_xy: np.ndarray, s: np.ndarray, at_start: bool, span: float = 10.0) -> np.ndarray:
+    """Unit direction of a route (P, 2) with arc lengths s (P,) over its first (or last) ``span`` m."""
+    if at_start:
+        p = np.array([np.interp(span, s, route_xy[:, 0]), np.interp(span, s, route_xy[:, 1])]) - route_xy[0]
+    else:
+        q = np.array([np.interp(s[-1] - span, s, route_xy[:, 0]), np.interp(s[-1] - span, s, route_xy[:, 1])])
+        p = route_xy[-1] - q
+    return p / max(float(np.hypot(*p)), 1e-9)
 
-    rng = np.random.default_rng(seed)
-    bounds = _BOUNDS
-    road_x = _random_roads(rng, bounds[0], bounds[2])
-    road_y = _random_roads(rng, bounds[1], bounds[3])
-    if len(road_x) < 2 or len(road_y) < 2:
-        return None
-    blocks = grid_blocks(road_x, road_y, ROAD_WIDTH, bounds)
-    start = _lane_pose(rng, road_x, road_y, bounds)
-    goal = _lane_pose(rng, road_x, road_y, bounds)
-    # a road route is at least the straight distance and about the Manhattan one: skip hopeless
-    # draws before paying for a search
-    straight = math.hypot(goal[0] - start[0], goal[1] - start[1])
-    manhattan = abs(goal[0] - start[0]) + abs(goal[1] - start[1])
-    if straight > 350.0 or manhattan < 250.0:
-        return None
-    try:
-        static = Scenario(f"random_city_{seed}", bounds, blocks, None, EgoSpec(), StartGoalPose(*start),
-                          StartGoalPose(*goal), ())
-        route = astar_trajectory(static, n_poses=200)
-    except ValueError:
-        return None
-    if not 250.0 <= route.length <= 350.0:
-        return None
-    # pick an intersection the route passes in its middle part and send a car through it
+
+def heading_disagreement(traj, start_heading: float, goal_heading: float, span: float = _AGREE_SPAN):
+    """(start, goal) largest angle (rad) between the path's direction of travel within the first / last
+    ``span`` m and the start / goal heading. A U-turn in place reads about pi."""
+    xy = np.stack([traj.x, traj.y], axis=1)
+    seg = np.diff(xy, axis=0)
+    ds = np.hypot(seg[:, 0], seg[:, 1])
+    keep = ds > 1e-9
+    seg, ds = seg[keep], ds[keep]
+    direction = np.arctan2(seg[:, 1], seg[:, 0])
+    s_mid = np.cumsum(ds) - 0.5 * ds
+    first = s_mid <= span
+    last = s_mid >= s_mid[-1] + 0.5 * ds[-1] - span
+    first[0] = last[-1] = True
+    dev_start = np.abs(np.angle(np.exp(1j * (direction[first] - start_heading)))).max()
+    dev_goal = np.abs(np.angle(np.exp(1j * (direction[last] - goal_heading)))).max()
+    return float(dev_start), float(dev_goal)
+
+
+def _dead_end_ahead(point: _RoadPoint, direction: float, road_x, road_y, bounds) -> bool:
+    """True when driving ``direction`` from ``point`` meets the map edge before a crossing road."""
+    crossing = np.array(road_y if point.vertical else road_x)
+    ahead = (crossing - point.along) * direction
+    return not np.any(ahead > 0.0)
+
+
+def _time_crossing_car(rng, route, road_x, road_y, bounds) -> MovingObstacle | None:
+    """A car driving straight through an intersection the route passes in its middle part, at the
+    moment the ego, driving the route at the desired speed, is there."""
     xy = np.stack([route.x, route.y], axis=1)
     inter = np.array([(x, y) for x in road_x for y in road_y])
     d = np.hypot(xy[:, None, 0] - inter[None, :, 0], xy[:, None, 1] - inter[None, :, 1])
@@ -226,39 +268,139 @@ def _try_random_city(seed: int) -> Scenario | None:
         lane = cy - sign * LANE_OFFSET
         path = np.array([[bounds[0] - 50, lane], [bounds[2] + 50, lane]])[:: int(sign)]
         s_ref = abs(route.x[k] - path[0, 0])
-    obs = timed_obstacle(path, speed, s_ref=s_ref, t_ref=float(route.t[k]))
-    try:
-        scenario = check_scenario(static.with_moving_obstacles((obs,)))
-    except ValueError:  # the car starts on the ego
-        return None
+    return timed_obstacle(path, speed, s_ref=s_ref, t_ref=float(route.t[k]))
+
+
+def _is_timing_test(scenario, route) -> bool:
+    """The route at the desired speed hits the moving car; at one of a few other speeds it does not."""
+    from dnfomp_nlp.geometry import check_trajectory
+
     if check_trajectory(scenario, route).collision_free:
+        return False
+    v = route.length / route.duration
+    return any(check_trajectory(scenario, route.with_times_at_speed(f * v)).collision_free
+               for f in _SPEED_FACTORS)
+
+
+def _free_start_goal(scenario) -> bool:
+    from dnfomp_nlp.geometry import collision_reasons
+
+    st, gl = scenario.start, scenario.goal
+    return not (collision_reasons(scenario, np.array([[st.x, st.y, st.theta, 0.0]]), include_moving=True)
+                or collision_reasons(scenario, np.array([[gl.x, gl.y, gl.theta, 0.0]]), include_moving=False))
+
+
+def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
+    from dnfomp_nlp.astar import astar_trajectory
+    from dnfomp_nlp.geometry import check_trajectory
+    from dnfomp_nlp.initial_path import initial_trajectory
+
+    rng = np.random.default_rng(seed)
+    bounds = _BOUNDS
+    road_x = _random_roads(rng, bounds[0], bounds[2])
+    road_y = _random_roads(rng, bounds[1], bounds[3])
+    if len(road_x) < 2 or len(road_y) < 2:
         return None
-    if not any(check_trajectory(scenario, route.with_times_at_speed(f * route.length / route.duration))
-               .collision_free for f in (0.6, 0.75, 1.3)):
+    blocks = grid_blocks(road_x, road_y, ROAD_WIDTH, bounds)
+    a, b = _road_point(rng, road_x, road_y, bounds), _road_point(rng, road_x, road_y, bounds)
+    if a is None or b is None:
+        return None
+    straight = float(np.hypot(*(b.xy() - a.xy())))
+    if hard:
+        # the goal lies behind the start: the route has to turn around
+        dir_a = float(rng.choice([-1.0, 1.0]))
+        dir_b = float(rng.choice([-1.0, 1.0]))
+        behind = float(np.dot(b.xy() - a.xy(), a.unit() * dir_a))
+        if not (40.0 <= straight <= 200.0 and behind < -0.5 * straight):
+            return None
+        if _dead_end_ahead(a, dir_a, road_x, road_y, bounds):
+            return None  # only a U-turn in the road would get out: not what this case is about
+    else:
+        manhattan = float(np.sum(np.abs(b.xy() - a.xy())))
+        if straight > 350.0 or manhattan < 250.0:
+            return None
+        # headings from the grid route between the centre-line points: leave along it, arrive along it
+        probe = Scenario(name, bounds, blocks, None, EgoSpec(), StartGoalPose(*a.xy(), 0.0),
+                         StartGoalPose(*b.xy(), 0.0), ())
+        try:  # a coarse grid is enough for the directions and a first length filter
+            grid = astar_trajectory(probe, n_poses=200, resolution=1.0)
+        except ValueError:
+            return None
+        if not 240.0 <= grid.length <= 360.0:
+            return None
+        gxy = np.stack([grid.x, grid.y], axis=1)
+        dir_a = 1.0 if np.dot(_direction_at(gxy, grid.arclength, True), a.unit()) >= 0 else -1.0
+        dir_b = 1.0 if np.dot(_direction_at(gxy, grid.arclength, False), b.unit()) >= 0 else -1.0
+    static = Scenario(name, bounds, blocks, None, EgoSpec(), StartGoalPose(*a.lane_pose(dir_a)),
+                      StartGoalPose(*b.lane_pose(dir_b)), ())
+    if not _free_start_goal(static):
+        return None
+    try:
+        route = initial_trajectory(static, n_poses=200)
+    except ValueError:
+        return None
+    if hard:
+        if not 100.0 <= route.length <= 500.0:
+            return None
+        routes = (route,)
+    else:
+        try:
+            grid = astar_trajectory(static, n_poses=200)
+        except ValueError:
+            return None
+        if not (250.0 <= grid.length <= 350.0 and 250.0 <= route.length <= 350.0):
+            return None
+        if max(heading_disagreement(grid, static.start.theta, static.goal.theta)) > _AGREE_ANGLE:
+            return None
+        if not check_trajectory(static, grid, include_moving=False).collision_free:
+            return None
+        routes = (route, grid)
+    obs = _time_crossing_car(rng, route, road_x, road_y, bounds)
+    if obs is None:
+        return None
+    scenario = static.with_moving_obstacles((obs,))
+    if not _free_start_goal(scenario):
+        return None
+    if not all(_is_timing_test(scenario, r) for r in routes):
         return None
     return scenario
 
 
-def random_city(seed: int) -> Scenario:
+def _check_seed(seed) -> int:
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer, got {type(seed).__name__} {seed!r}")
+    if seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed}")
+    return int(seed)
+
+
+def random_city(seed: int, hard: bool = False) -> Scenario:
     """A random city grid (blocks 40-90 m, 14 m roads) with one random moving car.
 
-    Start and goal are random lane poses 250-350 m of A* route apart; the car drives straight
-    through an intersection on the route (random direction, 5-12 m/s) and is timed to be there
-    when the ego driving the A* route at the desired speed is, so that route collides, while
-    the same route at 0.6x, 0.75x or 1.3x the speed is collision-free. Draws that miss these
-    properties are redrawn from seeds derived from ``seed``; the result depends only on ``seed``.
+    Start and goal are lane-centre poses (right-hand traffic) at least 15 m from any intersection.
+    Default: they are 250-350 m of route apart, and each heading is the direction the route leaves
+    the start / arrives at the goal, so both the grid A* route (``astar_trajectory``) and the
+    heading-aware initial path (``initial_path.initial_trajectory``) start and end along the
+    headings (within 75 degrees over their first / last 20 m: a turn at an intersection, never a
+    U-turn in place). ``hard=True``: the goal lies behind the start (40-200 m away, more behind it
+    than beside it) with a random lane direction, so the route must turn around (at an
+    intersection, around a block); the heading-aware path is 100-500 m; the start never faces a
+    dead end at the map edge.
+
+    The car drives straight through an intersection in the middle part of the heading-aware path
+    (random direction, 5-12 m/s), timed to be there when the ego driving that path at the desired
+    speed is, so that path collides, while the same path at 0.6x, 0.75x or 1.3x the speed is
+    collision-free; in the default mode the same holds for the grid A* route. Draws that miss these
+    properties are redrawn from seeds derived from ``seed``; the result depends only on ``seed``
+    and ``hard``. Name: ``random_city_<seed>`` or ``random_city_hard_<seed>``.
     """
-    if int(seed) != seed:
-        raise ValueError(f"seed must be an integer, got {seed!r}")
-    ss = np.random.SeedSequence(int(seed))
-    for child in ss.spawn(200):
-        sc = _try_random_city(int(child.generate_state(1)[0]))
+    seed = _check_seed(seed)
+    if not isinstance(hard, (bool, np.bool_)):
+        raise TypeError(f"hard must be True or False, got {type(hard).__name__} {hard!r}")
+    name = f"random_city_hard_{seed}" if hard else f"random_city_{seed}"
+    ss = np.random.SeedSequence([seed, 1] if hard else seed)
+    for child in ss.spawn(300):
+        sc = _try_random_city(int(child.generate_state(1)[0]), name, bool(hard))
         if sc is not None:
-            return _renamed(sc, f"random_city_{seed}")
-    raise ValueError(f"random_city({seed}) found no valid layout in 200 draws")
-
-
-def _renamed(sc: Scenario, name: str) -> Scenario:
-    from dataclasses import replace
-
-    return replace(sc, name=name)
+            return sc
+    raise ValueError(f"random_city({seed}, hard={bool(hard)}) found no valid layout in 300 draws")

@@ -24,8 +24,9 @@ def test_path_through_gap_has_the_contract_shape():
     assert np.allclose(tr.poses[0, :3], [20, 20, 0.3]) and np.allclose(tr.poses[-1, :3], [80, 20, -0.2])
     assert tr.t[0] == 0.0 and np.allclose(tr.speeds, sc.ego.desired_speed)
     seg = np.hypot(np.diff(tr.x), np.diff(tr.y))
-    # uniform arc length along the path; a chord across a corner of the path is a bit shorter
-    assert np.allclose(seg, seg.max(), rtol=0.1) and np.mean(np.isclose(seg, seg.max())) > 0.9
+    # uniform arc length along the path; a chord across a corner of the path is shorter (by the
+    # cosine of half the corner's turn, here at most ~60 degrees)
+    assert seg.min() > 0.8 * seg.max() and np.mean(np.isclose(seg, seg.max())) > 0.9
     assert check_trajectory(sc, tr).collision_free
     # it goes through the gap, and not much longer than the taut string around the wall ends
     assert tr.y.max() > 80.0

@@ -1,0 +1,811 @@
+"""Heading-aware, curvature-feasible initial path: a Hybrid A* with Dubins shots, then Dubins shortcuts.
+
+Why this algorithm. The grid A* (``dnfomp_nlp.astar``) ignores headings, so where the start heading
+points away from the route the optimiser is handed a U-turn in place. Joining Dubins curves to the
+grid path fixes the ends only where the road around them leaves room for the joint, and the grid
+path's corners still need rounding; a Hybrid A* gets headings, turning radius, U-turns at
+intersections and going around a block from one search, so it is the method here:
+
+1. Distance grid: the signed distance to everything the footprint must avoid (map bounds, static
+   polygons, the outside of the drivable area), from the grids ``dnfomp_nlp.geometry`` prepares for
+   its exact collision test (built once per map and shared with the verification), read with
+   bilinear interpolation. The car is covered by ``n`` discs along its long axis (their radius
+   exceeds half the width by at most ``ConfigInitialPath.disc_overhang``, so lanes of 3 m still fit).
+2. Heuristic: the grid distance to the goal (one Dijkstra, scipy, from the goal over ~1 m nodes
+   with room for half the car's width), weighted by ``heuristic_weight``.
+3. Search over continuous poses (x, y, theta) with a closed set of 1 m x 5 degree cells: each
+   expansion drives arcs of ``step`` m at a few curvatures up to ``curvature_factor x max_curvature``
+   (vectorised: every arc's disc samples are tested in one numpy pass), forward only unless
+   ``reverse=True``. Near the goal a Dubins curve to the exact goal pose is tried; the first
+   collision-free one ends the search.
+4. Shortcuts: greedy Dubins connections between the path's poses (same ends, same headings, never
+   a sharper turn) straighten the search's steering wiggles.
+5. Output: ``n_poses`` poses uniform in arc length sampled on the exact arcs (heading = tangent, or
+   tangent + pi on a reversed stretch), checked with ``geometry.check_trajectory`` (poses and the
+   straight chords between them); a failing check reruns the search with a larger margin.
+
+Reverse driving: the NLP's ``forward`` constraint forbids it, so the default is forward only and a
+map without a forward path raises ValueError (whose message suggests ``reverse=True``); with
+``reverse=True`` the search may also reverse (costlier), which finds three-point turns.
+
+Units: metres, radians, seconds; curvature 1/m.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+
+_TWO_PI = 2.0 * math.pi
+
+
+# ----------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class InitialPathConfig:
+    """Settings of :func:`initial_trajectory` (the defaults are the measured ones; see the module doc).
+
+    step: arc length of one search primitive (m). curvature_factor: fraction of ``ego.max_curvature``
+    the path may use (< 1 leaves the optimiser room). steering_levels: curvatures per side as
+    fractions of the planning curvature (0 is always included). heading_bins: closed-set heading
+    cells per turn. cell: closed-set position cell (m). margin: clearance beyond the disc cover the
+    search keeps (m). disc_overhang: how far the covering discs may reach past the car's sides (m).
+    heuristic_weight: weight on the grid distance (> 1 trades optimality for speed).
+    steer_cost, change_cost: extra cost per metre at full steering and per metre-equivalent of a
+    steering change (m). reverse_cost: cost factor on reversed metres; switch_cost: cost of a change
+    of direction (m). shot_distance: Dubins shots to the goal are tried within this grid distance of
+    it (m). max_expansions: search budget. retry_margin: added to ``margin`` for the one rerun after a
+    failed final check (m). shortcut: straighten the path with Dubins shortcuts.
+    """
+
+    step: float = 2.0
+    curvature_factor: float = 0.95
+    steering_levels: tuple[float, ...] = (0.25, 0.5, 1.0)
+    heading_bins: int = 72
+    cell: float = 1.0
+    margin: float = 0.1
+    disc_overhang: float = 0.1
+    heuristic_weight: float = 1.5
+    steer_cost: float = 0.05
+    change_cost: float = 0.1
+    reverse_cost: float = 2.0
+    switch_cost: float = 10.0
+    shot_distance: float = 40.0
+    lattice_cell: float = 2.0
+    lattice_penalty: float = 30.0
+    max_expansions: int = 30000
+    retry_margin: float = 0.3
+    shortcut: bool = True
+
+    def __post_init__(self) -> None:
+        for key in ("step", "cell", "disc_overhang", "heuristic_weight", "reverse_cost", "shot_distance",
+                    "retry_margin"):
+            _positive_number(key, getattr(self, key))
+        for key in ("margin", "steer_cost", "change_cost", "switch_cost", "lattice_cell", "lattice_penalty"):
+            v = _number(key, getattr(self, key))
+            if v < 0:
+                raise ValueError(f"{key} must be >= 0, got {v!r}")
+        cf = _positive_number("curvature_factor", self.curvature_factor)
+        if cf > 1.0:
+            raise ValueError(f"curvature_factor must be in (0, 1], got {cf!r}")
+        levels = tuple(self.steering_levels) if isinstance(self.steering_levels, (tuple, list)) else None
+        if not levels or any(not (0.0 < _number("steering_levels", v) <= 1.0) for v in levels):
+            raise ValueError(f"steering_levels must be a non-empty tuple of fractions in (0, 1], "
+                             f"got {self.steering_levels!r}")
+        object.__setattr__(self, "steering_levels", tuple(float(v) for v in levels))
+        for key in ("heading_bins", "max_expansions"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 8:
+                raise ValueError(f"{key} must be an integer >= 8, got {v!r}")
+        if not isinstance(self.shortcut, bool):
+            raise ValueError(f"shortcut must be True or False, got {self.shortcut!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> InitialPathConfig:
+        """Build from a dict; unknown keys raise ValueError naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown initial-path settings {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+
+def _number(name: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _positive_number(name: str, v) -> float:
+    x = _number(name, v)
+    if x <= 0:
+        raise ValueError(f"{name} must be positive, got {v!r}")
+    return x
+
+
+# ----------------------------------------------------------------------------- time profile
+def time_profile(s, v_start: float | None, v_cruise: float, accel: float) -> np.ndarray:
+    """Times (N,) s at arc lengths ``s`` (N,) m: start at ``v_start`` (m/s), then accelerate or brake
+    at ``accel`` (m/s^2) to ``v_cruise`` (m/s) and hold it.
+
+    ``v_start=None`` cruises from the start (t = s / v_cruise). ``s`` must start at 0 and increase
+    strictly (t then does too; from rest the first step takes sqrt(2 s_1 / accel)). Pure function.
+    """
+    arr = np.asarray(s, dtype=float)
+    if arr.ndim != 1 or arr.size < 1 or not np.all(np.isfinite(arr)):
+        raise ValueError(f"s must be a finite 1-D array of arc lengths (m), got shape {arr.shape}")
+    if arr[0] != 0.0 or np.any(np.diff(arr) <= 0.0):
+        raise ValueError("s must start at 0 and increase strictly (m)")
+    vc = _positive_number("v_cruise", v_cruise)
+    a = _positive_number("accel", accel)
+    if v_start is None:
+        return arr / vc
+    v0 = _number("v_start", v_start)
+    if v0 < 0.0:
+        raise ValueError(f"v_start must be >= 0 m/s or None, got {v_start!r}")
+    sign = 1.0 if vc >= v0 else -1.0  # accelerate toward a faster cruise, brake toward a slower one
+    s_ramp = abs(vc * vc - v0 * v0) / (2.0 * a)  # where the cruise speed is reached
+    ramp = arr <= s_ramp
+    v = np.sqrt(np.maximum(v0 * v0 + sign * 2.0 * a * np.minimum(arr, s_ramp), 0.0))
+    t_ramp = abs(vc - v0) / a
+    return np.where(ramp, np.abs(v - v0) / a, t_ramp + (arr - s_ramp) / vc)
+
+
+# ----------------------------------------------------------------------------- path segments
+# A path is a start pose and a list of segments (d, kappa, length): d = +1 forward / -1 reverse,
+# kappa the steering curvature (1/m, left positive), length >= 0 (m). The heading changes by
+# d * kappa per metre and the position moves d along the heading.
+def _segment_end(x, y, th, d, k, ell):
+    th1 = th + d * k * ell
+    if abs(k) > 1e-12:
+        return x + (math.sin(th1) - math.sin(th)) / k, y - (math.cos(th1) - math.cos(th)) / k, th1
+    return x + d * ell * math.cos(th), y + d * ell * math.sin(th), th1
+
+
+def _sample_path(pose, segments, s_query: np.ndarray, with_kappa: bool = False):
+    """Poses (K, 3) at path lengths ``s_query`` (K,) m along ``segments`` from ``pose``; theta is the car
+    heading (continuous, unwrapped). ``with_kappa``: also the (K,) curvature there."""
+    lengths = np.array([seg[2] for seg in segments])
+    bounds = np.concatenate([[0.0], np.cumsum(lengths)])
+    starts = [tuple(pose)]
+    for d, k, ell in segments:
+        starts.append(_segment_end(*starts[-1], d, k, ell))
+    idx = np.clip(np.searchsorted(bounds, s_query, side="right") - 1, 0, len(segments) - 1)
+    st = np.array(starts[:-1])[idx]
+    seg = np.array(segments)[idx]
+    u = np.clip(s_query - bounds[idx], 0.0, seg[:, 2])
+    d, k = seg[:, 0], seg[:, 1]
+    th = st[:, 2] + d * k * u
+    curved = np.abs(k) > 1e-12
+    ks = np.where(curved, k, 1.0)
+    x = np.where(curved, st[:, 0] + (np.sin(th) - np.sin(st[:, 2])) / ks, st[:, 0] + d * u * np.cos(st[:, 2]))
+    y = np.where(curved, st[:, 1] - (np.cos(th) - np.cos(st[:, 2])) / ks, st[:, 1] + d * u * np.sin(st[:, 2]))
+    poses = np.stack([x, y, th], axis=1)
+    return (poses, k) if with_kappa else poses
+
+
+def _sag(kappa, chord: float):
+    """How far (m) a chord of length ``chord`` (m) cuts inside an arc of curvature ``kappa`` (1/m)."""
+    k = np.maximum(np.abs(kappa), 1e-12)
+    return (1.0 - np.cos(np.minimum(k * chord, math.pi) / 2.0)) / k
+
+
+# ----------------------------------------------------------------------------- Dubins curves
+def _mod2pi(a: float) -> float:
+    return a % _TWO_PI
+
+
+def dubins_words(q0, q1, radius: float) -> list[tuple[float, list[tuple[float, float, float]]]]:
+    """Every Dubins word (LSL, RSR, LSR, RSL, RLR, LRL) from pose ``q0`` to ``q1`` (x, y, theta) with
+    turning radius ``radius`` (m): a list of (length m, forward segments), shortest first."""
+    dx, dy = q1[0] - q0[0], q1[1] - q0[1]
+    d = math.hypot(dx, dy) / radius
+    phi = math.atan2(dy, dx) if d > 1e-12 else 0.0
+    a, b = _mod2pi(q0[2] - phi), _mod2pi(q1[2] - phi)
+    sa, ca, sb, cb = math.sin(a), math.cos(a), math.sin(b), math.cos(b)
+    cab = math.cos(a - b)
+    out = []
+
+    def add(types: str, t: float, p: float, q: float) -> None:
+        k = 1.0 / radius
+        segs = []
+        for ch, ell in zip(types, (t, p, q), strict=True):
+            kappa = k if ch == "L" else (-k if ch == "R" else 0.0)
+            if ell * radius > 1e-9:
+                segs.append((1.0, kappa, ell * radius))
+        out.append(((t + p + q) * radius, segs))
+
+    p2 = 2 + d * d - 2 * cab + 2 * d * (sa - sb)  # LSL
+    if p2 >= 0:
+        tmp = math.atan2(cb - ca, d + sa - sb)
+        add("LSL", _mod2pi(tmp - a), math.sqrt(p2), _mod2pi(b - tmp))
+    p2 = 2 + d * d - 2 * cab + 2 * d * (sb - sa)  # RSR
+    if p2 >= 0:
+        tmp = math.atan2(ca - cb, d - sa + sb)
+        add("RSR", _mod2pi(a - tmp), math.sqrt(p2), _mod2pi(tmp - b))
+    p2 = -2 + d * d + 2 * cab + 2 * d * (sa + sb)  # LSR
+    if p2 >= 0:
+        p = math.sqrt(p2)
+        tmp = math.atan2(-ca - cb, d + sa + sb) - math.atan2(-2.0, p)
+        add("LSR", _mod2pi(tmp - a), p, _mod2pi(tmp - _mod2pi(b)))
+    p2 = -2 + d * d + 2 * cab - 2 * d * (sa + sb)  # RSL
+    if p2 >= 0:
+        p = math.sqrt(p2)
+        tmp = math.atan2(ca + cb, d - sa - sb) - math.atan2(2.0, p)
+        add("RSL", _mod2pi(a - tmp), p, _mod2pi(b - tmp))
+    c = (6.0 - d * d + 2 * cab + 2 * d * (sa - sb)) / 8.0  # RLR
+    if abs(c) <= 1.0:
+        p = _mod2pi(_TWO_PI - math.acos(c))
+        t = _mod2pi(a - math.atan2(ca - cb, d - sa + sb) + p / 2.0)
+        add("RLR", t, p, _mod2pi(a - b - t + p))
+    c = (6.0 - d * d + 2 * cab + 2 * d * (sb - sa)) / 8.0  # LRL
+    if abs(c) <= 1.0:
+        p = _mod2pi(_TWO_PI - math.acos(c))
+        t = _mod2pi(-a + math.atan2(-ca + cb, d + sa - sb) + p / 2.0)
+        add("LRL", t, p, _mod2pi(b - a - t + p))
+    out.sort(key=lambda w: w[0])
+    return out
+
+
+# ----------------------------------------------------------------------------- the map
+class _Clearance:
+    """Signed distance (m) to everything the footprint must avoid, on geometry's node grid, and the
+    disc cover of the car."""
+
+    def __init__(self, scenario, overhang: float) -> None:
+        from dnfomp_nlp.geometry import _static  # the prepared grids the exact test uses
+
+        geo = _static(scenario)
+        xmin, ymin, xmax, ymax = scenario.bounds
+        sd = None
+        for region in geo.regions:
+            g = geo.grid_for(region)
+            sd = g.sd if sd is None else np.minimum(sd, g.sd)
+            x0, y0, h = g.x0, g.y0, g.h
+        if sd is None:  # no polygons at all: only the bounds; a grid of the same layout
+            h = max(0.5, (max(xmax - xmin, ymax - ymin) + 2 * geo.length) / 699.0)
+            x0, y0 = xmin - geo.length, ymin - geo.length
+            shape = (int(math.ceil((xmax - x0 + geo.length) / h)) + 1,
+                     int(math.ceil((ymax - y0 + geo.length) / h)) + 1)
+            sd = np.full(shape, 1e6)  # finite: the bilinear lookup subtracts neighbours
+        xs = x0 + h * np.arange(sd.shape[0])
+        ys = y0 + h * np.arange(sd.shape[1])
+        edge = np.minimum(np.minimum(xs - xmin, xmax - xs)[:, None],
+                          np.minimum(ys - ymin, ymax - ys)[None, :])
+        self.sd = np.minimum(sd, edge)
+        self.flat = np.ascontiguousarray(self.sd).ravel()
+        self.x0, self.y0, self.h = float(x0), float(y0), float(h)
+        self.inv_h = 1.0 / self.h
+        self.nx, self.ny = self.sd.shape
+        self.xs, self.ys = xs, ys
+        length, width = geo.length, geo.width
+        # n discs along the long axis whose radius reaches past the sides by at most ``overhang``
+        half_span = math.sqrt((0.5 * width + overhang) ** 2 - (0.5 * width) ** 2)
+        n = max(1, math.ceil(0.5 * length / half_span))
+        self.offsets = (np.arange(n) + 0.5) * length / n - 0.5 * length
+        self.radius = math.hypot(0.5 * length / n, 0.5 * width)
+        self.half_width = 0.5 * width
+
+    def at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinearly interpolated signed distance at points (any shape), m (clamped to the grid)."""
+        # ufunc clamps: np.clip's Python wrapper costs more than the arithmetic on these small arrays
+        fx = np.minimum(np.maximum((x - self.x0) * self.inv_h, 0.0), self.nx - 1.000001)
+        fy = np.minimum(np.maximum((y - self.y0) * self.inv_h, 0.0), self.ny - 1.000001)
+        i = fx.astype(np.intp)
+        j = fy.astype(np.intp)
+        wx = fx - i
+        wy = fy - j
+        base = i * self.ny + j
+        f = self.flat
+        a = f[base] + wy * (f[base + 1] - f[base])
+        b = f[base + self.ny] + wy * (f[base + self.ny + 1] - f[base + self.ny])
+        return a + wx * (b - a)
+
+    def pose_clearance(self, poses: np.ndarray) -> np.ndarray:
+        """(K,) smallest disc clearance (distance minus disc radius, m) of poses (K, >=3)."""
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        px = poses[:, 0:1] + c[:, None] * self.offsets[None, :]
+        py = poses[:, 1:2] + s[:, None] * self.offsets[None, :]
+        return self.at(px, py).min(axis=1) - self.radius
+
+
+def _heuristic(clear: _Clearance, goal_xy, target_h: float = 1.0):
+    """Grid distance to the goal (m) on every ``stride``-th node with room for half the car's width.
+
+    Returns (dist (nx', ny') with inf where unreachable, x0, y0, spacing)."""
+    from dnfomp_nlp.astar import _graph
+
+    stride = max(1, int(round(target_h / clear.h)))
+    sd = clear.sd[::stride, ::stride]
+    hh = clear.h * stride
+    # a centre with room for the car is within half a diagonal of a node with this much room
+    free = sd >= clear.half_width - hh * math.sqrt(0.5)
+    gi = int(round((goal_xy[0] - clear.x0) / hh))
+    gj = int(round((goal_xy[1] - clear.y0) / hh))
+    gi, gj = min(max(gi, 0), sd.shape[0] - 1), min(max(gj, 0), sd.shape[1] - 1)
+    if not free[gi, gj]:
+        win = np.zeros_like(free)
+        win[max(0, gi - 2):gi + 3, max(0, gj - 2):gj + 3] = True
+        cand = np.argwhere(free & win)
+        if cand.size == 0:
+            raise ValueError("no initial path: the goal has no room for the car on the distance grid")
+        k = int(np.argmin(np.hypot(cand[:, 0] - gi, cand[:, 1] - gj)))
+        gi, gj = int(cand[k, 0]), int(cand[k, 1])
+    graph, ids = _graph(free, hh)
+    dist_nodes = dijkstra(graph, directed=True, indices=int(ids[gi, gj]))
+    dist = np.full(free.shape, np.inf)
+    dist[free] = dist_nodes
+    return dist, clear.x0, clear.y0, hh
+
+
+_LAT_DIRS = 8
+_UNIT8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
+
+
+@dataclass(frozen=True)
+class _Lattice:
+    """Heading-aware cost-to-goal (m) on a coarse lattice: cells of ``c`` m x 8 headings."""
+
+    dist: np.ndarray  # (nx, ny, 8), inf where the goal cannot be reached
+    x0: float
+    y0: float
+    c: float
+
+
+def _arc_offset(th0: float, th1: float, signed_radius: float) -> tuple[float, float]:
+    """Displacement (m) along a forward arc from heading th0 to th1 (left turn: radius > 0)."""
+    return (signed_radius * (math.sin(th1) - math.sin(th0)), -signed_radius * (math.cos(th1) - math.cos(th0)))
+
+
+def _lattice_heuristic(clear: _Clearance, goal, radius: float, cell: float) -> _Lattice:
+    """Cost (m) to reach the goal pose from each lattice state, driving forward with turns of
+    radius ``radius`` (m): from heading k a state moves one cell straight on or along a 45 degree
+    arc to heading k +- 1 (the arc's end rounded to a cell). A state is free when three points
+    on the car's axis keep half the car's width, less a quarter cell, from the map (distances at
+    the nearest node of the distance grid).
+
+    One Dijkstra from the goal state on the reversed lattice (scipy). This is what the position
+    grid cannot tell: a car facing away from the goal must first find room to turn."""
+    stride = max(1, int(round(cell / clear.h)))
+    cell = stride * clear.h  # lattice cells on distance-grid nodes: lookups become slices
+    sd = clear.sd
+    nx, ny = (sd.shape[0] - 1) // stride + 1, (sd.shape[1] - 1) // stride + 1
+    pad = int(math.ceil(clear.offsets[-1] / clear.h)) + 1
+    sdp = np.pad(sd, pad, constant_values=-1.0)
+    need = clear.half_width - 0.25 * cell
+    free = np.zeros((nx, ny, _LAT_DIRS), dtype=bool)
+    for k in range(_LAT_DIRS):
+        th = k * math.pi / 4
+        ok = np.ones((nx, ny), dtype=bool)
+        for off in (-clear.offsets[-1], 0.0, clear.offsets[-1]):
+            si = pad + int(round(off * math.cos(th) / clear.h))
+            sj = pad + int(round(off * math.sin(th) / clear.h))
+            ok &= sdp[si:si + stride * nx:stride, sj:sj + stride * ny:stride] >= need
+        free[:, :, k] = ok
+    m = 4  # lattice padding (cells) for shifted views
+    freep = np.pad(free, ((m, m), (m, m), (0, 0)))
+
+    def shifted(di: int, dj: int, k: int) -> np.ndarray:
+        """free[i + di, j + dj, k] for every (i, j) (False off the lattice)."""
+        return freep[m + di:m + di + nx, m + dj:m + dj + ny, k]
+
+    n = nx * ny * _LAT_DIRS
+    idx = np.arange(n).reshape(nx, ny, _LAT_DIRS)
+    # incoming edges of every state: 3 per state (straight on, from a left turn, from a right turn)
+    preds = np.zeros((nx, ny, _LAT_DIRS, 3), dtype=np.int64)
+    costs = np.zeros((nx, ny, _LAT_DIRS, 3))  # 0 = no edge (dropped below)
+    for k0 in range(_LAT_DIRS):
+        th0 = k0 * math.pi / 4
+        di, dj = _UNIT8[k0]
+        moves = [(0, k0, di, dj, 0, 0, cell * math.hypot(di, dj))]
+        for slot, turn in ((1, 1), (2, -1)):
+            th1 = th0 + turn * math.pi / 4
+            thm = th0 + turn * math.pi / 8
+            ex, ey = _arc_offset(th0, th1, turn * radius)
+            mx, my = _arc_offset(th0, thm, turn * radius)
+            moves.append((slot, (k0 + turn) % _LAT_DIRS, int(round(ex / cell)), int(round(ey / cell)),
+                          int(round(mx / cell)), int(round(my / cell)), radius * math.pi / 4))
+        for slot, k1, di, dj, mi, mj, cost in moves:
+            # (i, j, k1) is reached from (i - di, j - dj, k0) through the cell (i - di + mi, j - dj + mj)
+            ok = free[:, :, k1] & shifted(-di, -dj, k0)
+            if (mi, mj) != (0, 0):
+                ok &= shifted(mi - di, mj - dj, k0) | shifted(mi - di, mj - dj, k1)
+            preds[:, :, k1, slot] = np.where(ok, idx[:, :, k1] - (di * ny + dj) * _LAT_DIRS + (k0 - k1), 0)
+            costs[:, :, k1, slot] = np.where(ok, cost, 0.0)
+    graph = csr_matrix((costs.ravel(), preds.ravel(), np.arange(0, 3 * n + 1, 3)), shape=(n, n))
+    graph.eliminate_zeros()  # a far weight instead would still be searched
+    x0, y0 = float(clear.xs[0]), float(clear.ys[0])
+    gi = int(np.clip(round((goal[0] - x0) / cell), 0, nx - 1))
+    gj = int(np.clip(round((goal[1] - y0) / cell), 0, ny - 1))
+    kf = (goal[2] % _TWO_PI) / (math.pi / 4)
+    sources = sorted({int(math.floor(kf)) % _LAT_DIRS, int(math.ceil(kf)) % _LAT_DIRS})
+    d = dijkstra(graph, directed=True, indices=[int(idx[gi, gj, k]) for k in sources], min_only=True)
+    return _Lattice(d.reshape(nx, ny, _LAT_DIRS), x0, y0, float(cell))
+
+
+# ----------------------------------------------------------------------------- the search
+@dataclass(frozen=True)
+class _Prims:
+    d: np.ndarray  # (P,) direction +1 / -1
+    kappa: np.ndarray  # (P,) steering curvature, 1/m
+    level: np.ndarray  # (P,) steering as a fraction of the planning curvature, signed
+    end: np.ndarray  # (P, 3) end pose in the node frame
+    sx: np.ndarray  # (P, Q * D) disc centres in the node frame
+    sy: np.ndarray
+
+
+def _primitives(cfg: InitialPathConfig, kappa_max: float, offsets: np.ndarray, reverse: bool) -> _Prims:
+    levels = sorted({0.0, *cfg.steering_levels, *(-v for v in cfg.steering_levels)})
+    dirs = (1.0, -1.0) if reverse else (1.0,)
+    q = max(2, math.ceil(cfg.step / 0.5))
+    u = cfg.step * np.arange(1, q + 1) / q
+    rows = []
+    for d in dirs:
+        for lev in levels:
+            k = lev * kappa_max
+            th = d * k * u
+            if abs(k) > 1e-12:
+                x, y = np.sin(th) / k, (1.0 - np.cos(th)) / k
+            else:
+                x, y = d * u, np.zeros_like(u)
+            cx = x[:, None] + np.cos(th)[:, None] * offsets[None, :]
+            cy = y[:, None] + np.sin(th)[:, None] * offsets[None, :]
+            rows.append((d, k, lev, (x[-1], y[-1], th[-1]), cx.ravel(), cy.ravel()))
+    return _Prims(
+        d=np.array([r[0] for r in rows]), kappa=np.array([r[1] for r in rows]),
+        level=np.array([r[2] for r in rows]), end=np.array([r[3] for r in rows]),
+        sx=np.array([r[4] for r in rows]), sy=np.array([r[5] for r in rows]),
+    )
+
+
+class _NoPath(Exception):
+    pass
+
+
+def _segments_clear(clear: _Clearance, pose, segments, need: float, chord: float, ds: float = 0.4) -> bool:
+    """Do the disc samples every ``ds`` m along ``segments`` keep ``need`` m plus the chord sag clear?"""
+    total = sum(seg[2] for seg in segments)
+    if total <= 0:
+        return True
+    s = np.linspace(0.0, total, max(2, int(math.ceil(total / ds)) + 1))
+    poses, kappa = _sample_path(pose, segments, s, with_kappa=True)
+    return bool(np.all(clear.pose_clearance(poses) >= need + _sag(kappa, chord)))
+
+
+def _search(scenario, clear: _Clearance, heur, lattice: _Lattice | None, cfg: InitialPathConfig,
+            reverse: bool, margin: float, chord: float, stats: dict | None = None):
+    """Hybrid A* from the start to the goal pose: (start pose, segments) or raises _NoPath.
+
+    Every sample keeps ``margin`` m beyond the disc cover plus the sag of an output chord of
+    ``chord`` m on its arc (the verification interpolates straight between the output poses)."""
+    dist, hx0, hy0, hh = heur
+    hnx, hny = dist.shape
+    kappa = cfg.curvature_factor * scenario.ego.max_curvature
+    radius = 1.0 / kappa
+    prims = _primitives(cfg, kappa, clear.offsets, reverse)
+    n_prims = prims.d.size
+    st, gl = scenario.start, scenario.goal
+    start = (st.x, st.y, st.theta)
+    goal = (gl.x, gl.y, gl.theta)
+    prim_need = margin + _sag(prims.kappa, chord)
+    # a start or goal closer to the map than the cover allows may still be legal (the exact test
+    # decides): within a car length or so of them accept the clearance they have
+    start_clear = float(clear.pose_clearance(np.array([start]))[0]) - 1e-3
+    goal_clear = float(clear.pose_clearance(np.array([goal]))[0]) - 1e-3
+    near_end = 1.5 * scenario.ego.length
+    shot_need = min(margin, goal_clear)
+
+    lat = lattice.dist if lattice is not None else None
+    lnx, lny = (lat.shape[0], lat.shape[1]) if lat is not None else (0, 0)
+    lx0, ly0, linv = (lattice.x0, lattice.y0, 1.0 / lattice.c) if lattice is not None else (0.0, 0.0, 1.0)
+    bin8 = _LAT_DIRS / _TWO_PI
+    penalty = cfg.lattice_penalty
+
+    def h_at(x: float, y: float, th: float) -> float:
+        i = int(round((x - hx0) / hh))
+        j = int(round((y - hy0) / hh))
+        if not (0 <= i < hnx and 0 <= j < hny):
+            return math.inf
+        hg = float(dist[i, j])
+        if lat is None or hg == math.inf:
+            return hg
+        li = int(round((x - lx0) * linv))
+        lj = int(round((y - ly0) * linv))
+        if not (0 <= li < lnx and 0 <= lj < lny):
+            return hg + penalty
+        kf = (th % _TWO_PI) * bin8
+        k0 = int(kf) % _LAT_DIRS
+        hl = min(lat[li, lj, k0], lat[li, lj, (k0 + 1) % _LAT_DIRS])
+        # a state the coarse lattice does not know (snapped into a wall, say) is not pruned, only
+        # put behind the ones it knows
+        return max(hg, float(hl)) if hl != math.inf else hg + penalty
+
+    h0 = h_at(*start)
+    if not math.isfinite(h0):
+        raise _NoPath("disconnected")
+    w = cfg.heuristic_weight
+    bins = cfg.heading_bins
+    inv_cell = 1.0 / cfg.cell
+    bx0, by0 = scenario.bounds[0], scenario.bounds[1]
+    ncx = int(math.ceil((scenario.bounds[2] - bx0) * inv_cell)) + 4
+    bin_scale = bins / _TWO_PI
+
+    def key(x: float, y: float, th: float) -> int:
+        i = int((x - bx0) * inv_cell) + 2
+        j = int((y - by0) * inv_cell) + 2
+        return (j * ncx + i) * bins + int(round((th % _TWO_PI) * bin_scale)) % bins
+
+    step = cfg.step
+    level = prims.level.tolist()
+    dirs = prims.d.tolist()
+    cost = step * (1.0 + cfg.steer_cost * np.abs(prims.level)) * np.where(prims.d < 0, cfg.reverse_cost, 1.0)
+    cost = cost.tolist()
+    change = cfg.change_cost * step
+    xs, ys, ths, gs, parent, prim_of = [start[0]], [start[1]], [start[2]], [0.0], [-1], [-1]
+    best: dict[int, float] = {}
+    closed: set[int] = set()
+    heap = [(w * h0, 0)]
+    expansions = 0
+    since_shot, h_shot = 0, math.inf
+    while heap:
+        _, node = heapq.heappop(heap)
+        x, y, th = xs[node], ys[node], ths[node]
+        k_node = key(x, y, th)
+        if k_node in closed:
+            continue
+        closed.add(k_node)
+        expansions += 1
+        if expansions > cfg.max_expansions:
+            raise _NoPath("budget")
+        # an analytic Dubins curve to the exact goal pose ends the search when it is clear; tried
+        # when the search gets nearer the goal than at the last try, else every few expansions
+        h_node = h_at(x, y, th)
+        since_shot += 1
+        if h_node <= cfg.shot_distance and (h_node < h_shot - 0.5 * step or since_shot >= 8):
+            since_shot, h_shot = 0, min(h_shot, h_node)
+            for _length, segs in dubins_words((x, y, th), goal, radius)[:2]:
+                if _segments_clear(clear, (x, y, th), segs, shot_need, chord):
+                    if stats is not None:
+                        stats.update(expansions=expansions, states=len(xs))
+                    return start, _chain(node, parent, prim_of, prims, step) + segs
+        c, s = math.cos(th), math.sin(th)
+        gx = x + c * prims.sx - s * prims.sy
+        gy = y + s * prims.sx + c * prims.sy
+        clr = (clear.at(gx, gy) - clear.radius).reshape(n_prims, -1).min(axis=1)
+        need = prim_need
+        if math.hypot(x - start[0], y - start[1]) < near_end:
+            need = np.minimum(need, start_clear)
+        if math.hypot(x - goal[0], y - goal[1]) < near_end:
+            need = np.minimum(need, goal_clear)
+        ok = np.flatnonzero(clr >= need)
+        if ok.size == 0:
+            continue
+        ex = (x + c * prims.end[ok, 0] - s * prims.end[ok, 1]).tolist()
+        ey = (y + s * prims.end[ok, 0] + c * prims.end[ok, 1]).tolist()
+        eth = (th + prims.end[ok, 2]).tolist()
+        pp = prim_of[node]
+        g0 = gs[node]
+        for m, p in enumerate(ok.tolist()):
+            nx_, ny_, nth = ex[m], ey[m], eth[m]
+            h = h_at(nx_, ny_, nth)
+            if h == math.inf:
+                continue
+            g = g0 + cost[p]
+            if pp >= 0:
+                g += change * abs(level[p] - level[pp])
+                if dirs[p] != dirs[pp]:
+                    g += cfg.switch_cost
+            elif dirs[p] < 0:
+                g += cfg.switch_cost
+            k = key(nx_, ny_, nth)
+            if k in closed or best.get(k, math.inf) <= g:
+                continue
+            best[k] = g
+            xs.append(nx_)
+            ys.append(ny_)
+            ths.append(nth)
+            gs.append(g)
+            parent.append(node)
+            prim_of.append(p)
+            heapq.heappush(heap, (g + w * h, len(xs) - 1))
+    raise _NoPath("exhausted")
+
+
+def _chain(node, parent, prim_of, prims: _Prims, step: float) -> list:
+    segs = []
+    while parent[node] >= 0:
+        p = prim_of[node]
+        segs.append((float(prims.d[p]), float(prims.kappa[p]), step))
+        node = parent[node]
+    segs.reverse()
+    return _merge(segs)
+
+
+def _merge(segs: list) -> list:
+    out: list = []
+    for d, k, ell in segs:
+        if out and out[-1][0] == d and out[-1][1] == k:
+            out[-1] = (d, k, out[-1][2] + ell)
+        else:
+            out.append((d, k, ell))
+    return out
+
+
+# ----------------------------------------------------------------------------- shortcuts
+def _shortcut(clear: _Clearance, start, segments, radius: float, need: float, chord: float,
+              spacing: float = 2.0) -> list:
+    """Greedy Dubins shortcuts between poses along each forward stretch (reversed stretches kept)."""
+    out: list = []
+    pose = start
+    i = 0
+    while i < len(segments):
+        j = i
+        while j < len(segments) and segments[j][0] == segments[i][0]:
+            j += 1
+        stretch = segments[i:j]
+        if stretch[0][0] > 0:
+            out += _shortcut_stretch(clear, pose, stretch, radius, need, chord, spacing)
+        else:
+            out += stretch
+        for d, k, ell in stretch:
+            pose = _segment_end(*pose, d, k, ell)
+        i = j
+    return _merge(out)
+
+
+def _shortcut_stretch(clear, pose, segs, radius, need, chord, spacing) -> list:
+    total = sum(s[2] for s in segs)
+    n = max(2, int(round(total / spacing)) + 1)
+    s_way = np.linspace(0.0, total, n)
+    way = _sample_path(pose, segs, s_way)
+    way[0] = pose
+    way[-1] = _sample_path(pose, segs, np.array([total]))[0]
+    out: list = []
+    a = 0
+    while a < n - 1:
+        # the furthest waypoint reachable by a clear Dubins curve no longer than the path: a
+        # bisection that probes the far end first (often the whole rest of a straight stretch)
+        best = None
+        lo, hi = a + 1, n - 1
+        probe = hi
+        while lo <= hi:
+            segs_ab = _clear_dubins(clear, way[a], way[probe], s_way[probe] - s_way[a], radius, need, chord)
+            if segs_ab is not None:
+                best = (probe, segs_ab)
+                lo = probe + 1
+            else:
+                hi = probe - 1
+            probe = (lo + hi + 1) // 2
+        if best is None:  # keep the path itself to the next waypoint
+            out += _sub_segments(segs, s_way[a], s_way[a + 1])
+            a += 1
+        else:
+            out += best[1]
+            a = best[0]
+    return out
+
+
+def _clear_dubins(clear, qa, qb, max_length: float, radius: float, need: float, chord: float):
+    """The shortest clear Dubins word from qa to qb no longer than ``max_length`` (m), or None."""
+    for length, segs in dubins_words(tuple(qa), tuple(qb), radius):
+        if length > max_length + 1e-6:
+            return None
+        if _segments_clear(clear, tuple(qa), segs, need, chord):
+            return segs
+    return None
+
+
+def _sub_segments(segs, s0: float, s1: float) -> list:
+    out = []
+    acc = 0.0
+    for d, k, ell in segs:
+        lo, hi = max(s0, acc), min(s1, acc + ell)
+        if hi > lo + 1e-12:
+            out.append((d, k, hi - lo))
+        acc += ell
+    return out
+
+
+# ----------------------------------------------------------------------------- public entry point
+def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False,
+                       config: InitialPathConfig | None = None) -> Trajectory:
+    """A statically collision-free start trajectory that respects the start and goal headings.
+
+    Leaves the start pose along its heading and arrives at the goal pose along the goal heading;
+    curvature at most ``config.curvature_factor x scenario.ego.max_curvature`` (1/m) everywhere;
+    forward only unless ``reverse=True`` (then reversed stretches, e.g. three-point turns, may
+    appear; there the car's heading is the path tangent + pi). Static map only: bounds, static
+    polygons, drivable area (moving obstacles are ignored).
+
+    Returns a Trajectory of ``n_poses`` poses (x, y, theta of the footprint centre, t) uniform in arc
+    length on the exact arcs, first and last pose exactly the start and goal, theta the exact path
+    heading, t = arc length / ``ego.desired_speed`` (s). Raises ValueError when the start or goal
+    collides, when the free space does not connect them, when no forward (or, with ``reverse``,
+    any) path within the curvature limit is found, or when ``n_poses`` is too small for the
+    chords between poses to stay clear.
+    """
+    if isinstance(n_poses, bool) or not isinstance(n_poses, (int, np.integer)) or n_poses < 2:
+        raise ValueError(f"n_poses must be an integer >= 2, got {n_poses!r}")
+    if not isinstance(reverse, bool):
+        raise ValueError(f"reverse must be True or False, got {reverse!r}")
+    cfg = InitialPathConfig() if config is None else config
+    if not isinstance(cfg, InitialPathConfig):
+        raise ValueError(f"config must be an InitialPathConfig, got {type(cfg).__name__}")
+    from dnfomp_nlp.geometry import collision_mask, collision_reasons
+
+    st, gl = scenario.start, scenario.goal
+    for what, p in (("start", st), ("goal", gl)):
+        reasons = collision_reasons(scenario, np.array([[p.x, p.y, p.theta, 0.0]]), include_moving=False)
+        if reasons:
+            raise ValueError(f"no initial path: the {what} pose ({p.x:.2f}, {p.y:.2f}, {p.theta:.3f}) "
+                             f"collides with the static map ({', '.join(reasons)})")
+    if math.hypot(gl.x - st.x, gl.y - st.y) < 1e-6 and abs(wrap_angle(gl.theta - st.theta)) < 1e-9:
+        raise ValueError("no initial path: start and goal poses coincide; nothing to plan")
+    clear = _Clearance(scenario, cfg.disc_overhang)
+    heur = _heuristic(clear, (gl.x, gl.y))
+    kappa = cfg.curvature_factor * scenario.ego.max_curvature
+    lattice = (_lattice_heuristic(clear, (gl.x, gl.y, gl.theta), 1.0 / kappa, cfg.lattice_cell)
+               if cfg.lattice_cell > 0 else None)
+    dist, hx0, hy0, hh = heur
+    i0 = min(max(int(round((st.x - hx0) / hh)), 0), dist.shape[0] - 1)
+    j0 = min(max(int(round((st.y - hy0) / hh)), 0), dist.shape[1] - 1)
+    n = int(n_poses)
+    # the output's pose spacing, first from the grid distance, then from the path found
+    chord = 1.1 * float(dist[i0, j0]) / (n - 1) if math.isfinite(dist[i0, j0]) else 0.0
+    first = None
+    for attempt, margin in enumerate((cfg.margin, cfg.margin + cfg.retry_margin)):
+        try:
+            start, segs = _search(scenario, clear, heur, lattice, cfg, reverse, margin, chord)
+        except _NoPath as why:
+            if attempt == 0 or str(why) == "disconnected":
+                raise ValueError(_no_path_message(scenario, str(why), reverse, kappa, cfg)) from None
+            break
+        if cfg.shortcut:
+            segs = _shortcut(clear, start, segs, 1.0 / kappa, margin, chord)
+        traj = _to_trajectory(scenario, start, segs, n)
+        # the verdict of check_trajectory(include_moving=False): the same dense poses, without
+        # the clearance distances it also reports
+        dense = traj.densified(max_ds=0.25, max_dt=0.05).poses
+        hit = collision_mask(scenario, dense, include_moving=False)
+        if not hit.any():
+            return traj
+        first = dense[int(np.argmax(hit))]
+        chord = max(chord, 1.05 * traj.length / (n - 1))
+    where = f" (first at x = {first[0]:.1f}, y = {first[1]:.1f})" if first is not None else ""
+    raise ValueError(
+        f"no initial path with {n_poses} poses in scenario {scenario.name!r}: the path found is clear, but "
+        f"the straight chords between its poses collide{where}; use more poses"
+    )
+
+
+def _no_path_message(scenario, why: str, reverse: bool, kappa: float, cfg: InitialPathConfig) -> str:
+    st, gl = scenario.start, scenario.goal
+    head = (f"no initial path from start ({st.x:.1f}, {st.y:.1f}, {st.theta:.2f} rad) to goal "
+            f"({gl.x:.1f}, {gl.y:.1f}, {gl.theta:.2f} rad) in scenario {scenario.name!r}: ")
+    if why == "disconnected":
+        return head + "the free space (room for half the car's width) does not connect them"
+    kind = "path (forward or reverse)" if reverse else "forward path"
+    tail = "" if reverse else "; reverse=True allows reversing (three-point turns)"
+    if why == "budget":
+        return head + (f"no {kind} within curvature {kappa:.3f} 1/m found in {cfg.max_expansions} "
+                       f"search expansions{tail}")
+    return head + f"no {kind} within curvature {kappa:.3f} 1/m exists at this resolution{tail}"
+
+
+def _to_trajectory(scenario, start, segs, n: int) -> Trajectory:
+    total = sum(seg[2] for seg in segs)
+    s = np.linspace(0.0, total, n)
+    p = _sample_path(start, segs, s)
+    gl = scenario.goal
+    p[0] = start
+    # the last heading on the branch of the path's own heading, so theta stays continuous
+    p[-1] = (gl.x, gl.y, p[-1, 2] + wrap_angle(gl.theta - p[-1, 2]))
+    return Trajectory(p[:, 0], p[:, 1], p[:, 2], s / scenario.ego.desired_speed)
