@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from dnfomp_nlp.config import FieldConfig
 from dnfomp_nlp.geometry import check_trajectory, label_function
 from dnfomp_nlp.registry import MethodOutput, register_method
 from dnfomp_nlp.scenario import MovingObstacle, Scenario, problem_from_scenario
@@ -36,81 +37,68 @@ from formulations.status import Status
 
 
 @dataclass(frozen=True)
-class AdamPlannerConfig(AdamConfig):
-    """AdamConfig plus the field and the weights.
-
-    activation: the field's (paper: relu). fourier_features: Fourier features on (x, y) as the NFOMP
-    code has; 0, the default, is the paper's plain MLP (with 16 the online-trained field never
-    learned the crossing car: 0/3 seeds collision-free on crossing against 3/3 without).
-    fourier_time: space-time Fourier features (off: the paper's field; see field.CollisionField).
-    training: the trainer settings (None: defaults). weights: the loss weights (Table I by default;
-    the sensitivity study varies them).
-    """
-
-    activation: str = "relu"
-    training: TrainConfig | None = None
-    fourier_features: int = 0
-    fourier_time: bool = False
-    weights: Weights = Weights()
-
-    def solver(self, **overrides: Any) -> AdamConfig:
-        """The plain optimiser settings, with ``overrides`` applied."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(AdamConfig)}
-        values.update(overrides)
-        return AdamConfig(**values)
-
-
-@dataclass(frozen=True)
-class NfompConfig(AdamPlannerConfig):
-    """The static NFOMP baseline: the same optimiser without time (``dynamic`` must stay False)."""
-
-    dynamic: bool = False
-
-
-@dataclass(frozen=True)
-class ReplanConfig(AdamPlannerConfig):
+class ReplanSettings:
     """Continuous replanning against frozen snapshots of the moving obstacles.
 
-    interval_s: driving time between replans (s). replan_iterations: Adam iterations of each replan
-    after the first (the first plan runs ``iterations``); those short runs check the ground truth every
-    ``replan_check_every`` iterations from the start. max_replans: safety cap on the number of plans.
+    interval_s: driving time between replans (s). iterations: Adam iterations of each replan after
+    the first (the first plan runs ``solver.iterations``); those short runs check the ground truth
+    every ``check_every`` iterations from the start. max_replans: safety cap on the number of plans.
     """
 
-    dynamic: bool = False
     interval_s: float = 2.0
-    replan_iterations: int = 100
-    replan_check_every: int = 25
+    iterations: int = 100
+    check_every: int = 25
     max_replans: int = 100
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not (np.isfinite(self.interval_s) and self.interval_s > 0):
             raise ValueError(f"interval_s must be a positive number of seconds, got {self.interval_s}")
-        for name in ("replan_iterations", "replan_check_every", "max_replans"):
+        for name in ("iterations", "check_every", "max_replans"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
 
 
+@dataclass(frozen=True)
+class AdamPlannerConfig:
+    """The ``adam`` method (DNFOMP): the paper's field, its online training, the optimiser, the weights.
+
+    field: the paper's plain MLP by default (with 16 Fourier features on (x, y) the online-trained
+    field never learned the crossing car: 0/3 seeds collision-free on crossing against 3/3 without).
+    weights: Table I by default (the sensitivity study varies them).
+    """
+
+    field: FieldConfig = FieldConfig()
+    train: TrainConfig = TrainConfig()
+    solver: AdamConfig = AdamConfig()
+    weights: Weights = Weights()
+
+
+@dataclass(frozen=True)
+class NfompConfig(AdamPlannerConfig):
+    """The static NFOMP baseline: the same optimiser without time (``solver.dynamic`` stays False)."""
+
+    solver: AdamConfig = AdamConfig(dynamic=False)
+
+
+@dataclass(frozen=True)
+class ReplanConfig(AdamPlannerConfig):
+    """Continuous replanning (paper Sec. III.A) with the static optimiser."""
+
+    solver: AdamConfig = AdamConfig(dynamic=False)
+    replan: ReplanSettings = ReplanSettings()
+
+
 def make_field(scenario: Scenario, config: AdamPlannerConfig, seed: int) -> CollisionField:
     """The paper's field for ``scenario``: normalised by its bounds and time horizon."""
-    return CollisionField(
-        activation=config.activation,
-        bounds=tuple(scenario.bounds),
-        t_range=(0.0, scenario.horizon_hint()),
-        dynamic=config.dynamic,
-        fourier_features=config.fourier_features,
-        fourier_time=config.fourier_time,
-        seed=seed,
-    )
+    return config.field.build(scenario, seed, dynamic=config.solver.dynamic)
 
 
 def make_trainer(
     model: CollisionField, scenario: Scenario, include_moving: bool, config: AdamPlannerConfig, seed: int
 ) -> FieldTrainer:
     """An online trainer of ``model`` with the exact labels of ``scenario``."""
-    training = config.training if config.training is not None else TrainConfig()
     return FieldTrainer(
-        model, label_function(scenario, include_moving=include_moving), config=training, seed=seed
+        model, label_function(scenario, include_moving=include_moving), config=config.train, seed=seed
     )
 
 
@@ -152,7 +140,7 @@ def _run_single(
         initial.poses,
         trainer,
         make_checker(seen, include_moving),
-        config.solver(),
+        config.solver,
         config.weights,
         seed,
     )
@@ -163,15 +151,15 @@ def _run_single(
     "adam", AdamPlannerConfig, "DNFOMP: the paper's Adam/Lagrange optimiser with a dynamic field"
 )
 def run_adam(scenario: Scenario, initial: Trajectory, seed: int, config: AdamPlannerConfig) -> MethodOutput:
-    if not config.dynamic:
-        raise ValueError("method 'adam' is the dynamic planner; use method 'nfomp' for dynamic=False")
+    if not config.solver.dynamic:
+        raise ValueError("method 'adam' is the dynamic planner; use method 'nfomp' for solver.dynamic=False")
     return _run_single(scenario, initial, seed, config, include_moving=True)
 
 
 @register_method("nfomp", NfompConfig, "NFOMP: the static baseline, moving obstacles ignored, timed at v_e")
 def run_nfomp(scenario: Scenario, initial: Trajectory, seed: int, config: NfompConfig) -> MethodOutput:
-    if config.dynamic:
-        raise ValueError("method 'nfomp' is the static planner; use method 'adam' for dynamic=True")
+    if config.solver.dynamic:
+        raise ValueError("method 'nfomp' is the static planner; use method 'adam' for solver.dynamic=True")
     return _run_single(scenario, initial, seed, config, include_moving=False)
 
 
@@ -195,8 +183,8 @@ def _warm_start(plan: Trajectory, t_cut: float, n: int) -> Trajectory:
 
 @register_method("replan", ReplanConfig, "continuous replanning against frozen obstacles (paper Sec. III.A)")
 def run_replan(scenario: Scenario, initial: Trajectory, seed: int, config: ReplanConfig) -> MethodOutput:
-    if config.dynamic:
-        raise ValueError("method 'replan' plans with the static field; dynamic must be False")
+    if config.solver.dynamic:
+        raise ValueError("method 'replan' plans with the static field; solver.dynamic must be False")
     n = initial.n
     model = make_field(scenario, config, seed)
     timings = {"field_training": 0.0, "solve": 0.0, "collision_checks": 0.0}
@@ -206,16 +194,18 @@ def run_replan(scenario: Scenario, initial: Trajectory, seed: int, config: Repla
     t_now, start, warm = 0.0, None, initial
     iterations, wall = 0, 0.0
     finished = False
-    for k in range(config.max_replans):
+    settings = config.replan
+    for k in range(settings.max_replans):
         snapshot = frozen_at(scenario, t_now)
         first = k == 0
         solver = (
-            config.solver()
+            config.solver
             if first
-            else config.solver(
-                iterations=config.replan_iterations,
+            else dataclasses.replace(
+                config.solver,
+                iterations=settings.iterations,
                 check_from=0,
-                check_every=config.replan_check_every,
+                check_every=settings.check_every,
                 field_warmup=0,
             )
         )
@@ -247,19 +237,19 @@ def run_replan(scenario: Scenario, initial: Trajectory, seed: int, config: Repla
                 "length": plan.length,
             }
         )
-        if plan.duration <= config.interval_s:
+        if plan.duration <= settings.interval_s:
             driven = plan.poses
             finished = True
         else:
-            driven = np.concatenate([plan.poses[plan.t < config.interval_s], plan.at(config.interval_s)])
+            driven = np.concatenate([plan.poses[plan.t < settings.interval_s], plan.at(settings.interval_s)])
         driven = driven.copy()
         driven[:, 3] += t_now
         pieces.append(driven if first else driven[1:])
         if finished:
             break
-        start = tuple(float(v) for v in plan.at(config.interval_s)[0, :3])
-        warm = _warm_start(plan, config.interval_s, n)
-        t_now += config.interval_s
+        start = tuple(float(v) for v in plan.at(settings.interval_s)[0, :3])
+        warm = _warm_start(plan, settings.interval_s, n)
+        t_now += settings.interval_s
     failed = [r for r in replans if r["status"] != Status.SOLVED.value]
     if not finished:
         status, message = Status.MAX_ITERATIONS, f"goal not reached after {len(replans)} replans"

@@ -1,34 +1,104 @@
-"""``plan()``: the public entry point. A* start, the chosen method, then exact verification and metrics.
+"""``plan()``: the public entry point. Initial path, the chosen method, then exact verification and metrics.
 
-Every plan goes through the same verification (``geometry.check_trajectory``) and the same metrics and
-residuals, whatever the method, so that a method can never report itself collision-free.
+Every plan goes through the same verification (``geometry.check_trajectory`` and the goal region) and
+the same metrics and residuals, whatever the method, so that a method can never report itself
+collision-free. ``PlanResult.status`` is the plan's verdict (:data:`PLAN_STATUSES`), derived from the
+verification and the solver's own status (``solver_status``): a plan that collides is never "solved".
 """
 
 from __future__ import annotations
 
-import dataclasses
+import math
+import os
 import time
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from typing import Any
 
+import numpy as np
+
 from dnfomp_nlp import planners_adam, planners_nlp, planners_sqp  # noqa: F401  (register the methods)
 from dnfomp_nlp.astar import astar_trajectory
-from dnfomp_nlp.geometry import CollisionReport, check_trajectory
+from dnfomp_nlp.config import config_to_dict, override
+from dnfomp_nlp.geometry import CollisionReport, check_scenario, check_trajectory
 from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
-from dnfomp_nlp.trajectory import Trajectory
-from formulations.problem import replace_checked, residuals
+from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from formulations.problem import residuals
+from formulations.status import Status
+
+#: the verdicts a plan can get, best first
+PLAN_STATUSES = (
+    "solved",  # converged, collision-free (exact geometry, moving obstacles included), in the goal region
+    "collides",  # the trajectory collides, whatever the solver said
+    "goal_missed",  # collision-free but not in the goal region (position, heading, time or speed)
+    "max_iterations",  # collision-free and at the goal, but the solver ran out of iterations
+    "time_limit",  # ... or out of time
+    "infeasible",  # ... or found its constraints infeasible
+    "failed",  # ... or failed otherwise (numerical trouble, divergence)
+    "no_path",  # no initial path exists (recorded by the harness; plan() raises NoPathError)
+    "interrupted",  # stopped by the user (recorded by the harness; plan() raises KeyboardInterrupt)
+)
+_SOLVER_FAILURES = {
+    Status.MAX_ITERATIONS: "max_iterations",
+    Status.TIME_LIMIT: "time_limit",
+    Status.INFEASIBLE: "infeasible",
+}
+#: tolerances of the goal-region check (m, rad, s, m/s): the NLP meets its constraints to ~1e-8
+GOAL_TOLERANCE = 1e-3
+MAX_POSES = 1000
+
+
+class NoPathError(ValueError):
+    """No initial path connects the start to the goal on the static map."""
+
+
+def plan_status(solver_status: Status, collision_free: bool, at_goal: bool) -> str:
+    """The plan's verdict (one of :data:`PLAN_STATUSES`) from its verification and the solver's status."""
+    if not collision_free:
+        return "collides"
+    if not at_goal:
+        return "goal_missed"
+    if solver_status.converged:
+        return "solved"
+    return _SOLVER_FAILURES.get(solver_status, "failed")
+
+
+def goal_misses(scenario: Scenario, trajectory: Trajectory, tol: float = GOAL_TOLERANCE) -> list[str]:
+    """What of the goal region the trajectory's end misses: [] when it is inside.
+
+    The final pose within the box around the goal pose (in its heading frame), its heading within the
+    tolerance, the arrival time in the window, the last segment's speed in the speed window.
+    """
+    g, region = scenario.goal, scenario.goal_region
+    x, y, th, t = trajectory.poses[-1]
+    c, s = math.cos(g.theta), math.sin(g.theta)
+    along, across = c * (x - g.x) + s * (y - g.y), -s * (x - g.x) + c * (y - g.y)
+    misses = []
+    if abs(along) > region.half_length + tol or abs(across) > region.half_width + tol:
+        misses.append(f"position ({along:.3f}, {across:.3f}) m from the goal in its frame")
+    if abs(float(wrap_angle(th - g.theta))) > region.heading_tolerance + tol:
+        misses.append(f"heading {th:.3f} rad against {g.theta:.3f}")
+    if region.time is not None and not region.time[0] - tol <= t <= region.time[1] + tol:
+        misses.append(f"arrival at {t:.2f} s outside {list(region.time)}")
+    if region.speed is not None:
+        v = float(trajectory.speeds[-1])
+        if not region.speed[0] - tol <= v <= region.speed[1] + tol:
+            misses.append(f"arrival speed {v:.2f} m/s outside {list(region.speed)}")
+    return misses
 
 
 @dataclass
 class PlanResult:
     """The outcome of ``plan()``.
 
-    status: the solver's status (``formulations.status.Status`` value as a string). collision_free:
-    the exact ground-truth verdict on the dense trajectory, including the moving obstacles.
-    ``success`` needs both. timings (s): astar, field_training, build, solve, verification, total.
+    status: the plan's verdict (see :data:`PLAN_STATUSES`); solver_status: the solver's own status
+    (``formulations.status.Status`` value), converged: whether the solver converged. collision: the
+    exact ground-truth report on the dense trajectory, moving obstacles included. goal_misses: what of
+    the goal region the end misses ([] = reached). timings (s): initial_path, field_training, build,
+    solve, verification, total. A pickled result (e.g. from a worker process) drops what only a warm
+    re-solve in the same process can use (``extra["warm_state"]``).
     """
 
     method: str
@@ -37,8 +107,10 @@ class PlanResult:
     trajectory: Trajectory
     initial: Trajectory
     status: str
+    solver_status: str
     converged: bool
     collision: CollisionReport
+    goal_misses: list[str]
     metrics: dict[str, float]
     residuals: dict[str, float]
     timings: dict[str, float]
@@ -57,14 +129,99 @@ class PlanResult:
 
     @property
     def success(self) -> bool:
-        return self.converged and self.collision_free
+        return self.status == "solved"
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["extra"] = {k: v for k, v in self.extra.items() if k != "warm_state"}
+        return state
 
 
-def make_config(method: str, options: dict[str, Any]) -> Any:
-    """The method's frozen config with ``options`` applied; unknown method or key -> ValueError."""
+def make_config(method: str, options: dict[str, Any] | None = None, parse_strings: bool = False) -> Any:
+    """The method's config tree with ``options`` applied (``dnfomp_nlp.config.override``: dotted paths
+    or unique leaf names, typed values). Unknown method -> ValueError; bad option -> ValueError or
+    TypeError naming it."""
+    if not isinstance(method, str):
+        raise TypeError(f"method must be a string, got {type(method).__name__}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; known methods: {', '.join(sorted(METHODS))}")
-    return replace_checked(METHODS[method].config_cls(), options)
+    return override(
+        METHODS[method].config_cls(), options or {}, parse_strings=parse_strings, owner=f"method {method!r}"
+    )
+
+
+def _check_args(scenario: Any, seed: Any, n_poses: Any, initial: Any) -> Scenario:
+    if isinstance(scenario, (str, os.PathLike)):
+        scenario = load_scenario(scenario)
+    elif not isinstance(scenario, Scenario):
+        raise TypeError(
+            f"scenario must be a Scenario, a built-in name or a file path, got {type(scenario).__name__}"
+        )
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer, got {type(seed).__name__} {seed!r}")
+    if not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be in [0, 2**32), got {seed}")
+    if isinstance(n_poses, bool) or not isinstance(n_poses, (int, np.integer)):
+        raise TypeError(f"n_poses must be an integer, got {type(n_poses).__name__} {n_poses!r}")
+    if not 3 <= n_poses <= MAX_POSES:
+        raise ValueError(f"n_poses must be in [3, {MAX_POSES}], got {n_poses}")
+    if initial is not None and not isinstance(initial, Trajectory):
+        raise TypeError(f"initial must be a Trajectory or None, got {type(initial).__name__}")
+    return check_scenario(scenario)
+
+
+def initial_path(scenario: Scenario, n_poses: int) -> Trajectory:
+    """The start trajectory every method begins from: the static map's shortest path, timed for the
+    scenario (its recorded start speed, its goal time window). Raises NoPathError when none exists."""
+    try:
+        path = astar_trajectory(scenario, n_poses=n_poses)
+    except ValueError as err:
+        raise NoPathError(str(err)) from None
+    return retimed(path, scenario)
+
+
+#: acceleration (m/s^2) of the initial guess's speed profile from a recorded start speed (a nominal,
+#: comfortable value; the NLP then finds its own profile within its acceleration bound)
+INITIAL_ACCEL = 2.0
+
+
+def _profile_times(s: np.ndarray, v0: float, v_cruise: float, accel: float) -> np.ndarray:
+    """Times (s) at arc lengths ``s`` (m) of a profile that changes from v0 to v_cruise at ``accel``
+    (m/s^2) and then cruises."""
+    if abs(v_cruise - v0) < 1e-12:
+        return s / v_cruise
+    a = accel if v_cruise > v0 else -accel
+    d_ramp = (v_cruise**2 - v0**2) / (2 * a)
+    ramp = s <= d_ramp
+    t = np.empty_like(s)
+    t[ramp] = (np.sqrt(np.maximum(v0**2 + 2 * a * s[ramp], 0.0)) - v0) / a
+    t_ramp = (v_cruise - v0) / a
+    t[~ramp] = t_ramp + (s[~ramp] - d_ramp) / v_cruise
+    return t
+
+
+def retimed(path: Trajectory, scenario: Scenario) -> Trajectory:
+    """``path`` with times that start at the recorded start speed (if any) and arrive inside the goal
+    time window (if any) when the speed limit allows: the cruise speed is lowered until it does."""
+    v0, window = scenario.start.v, scenario.goal_region.time
+    if v0 is None and window is None:
+        return path
+    s = path.arclength
+    v_max = scenario.ego.desired_speed
+    start = v_max if v0 is None else min(max(v0, 0.0), v_max)
+
+    def times(v_cruise: float) -> np.ndarray:
+        return _profile_times(s, start, v_cruise, INITIAL_ACCEL)
+
+    t = times(v_max)
+    if window is not None and t[-1] < window[0]:
+        target = window[0] + 0.25 * (min(window[1], window[0] + 8.0) - window[0])
+        lo, hi = 1e-3, v_max
+        for _ in range(60):  # arrival time decreases with the cruise speed: bisection
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if times(mid)[-1] > target else (mid, hi)
+        t = times(hi)
+    return Trajectory(path.x, path.y, path.theta, t - t[0])  # s strictly increases, so does t
 
 
 def plan(
@@ -77,37 +234,38 @@ def plan(
 ) -> PlanResult:
     """Plan a timed trajectory for ``scenario`` with ``method`` (see ``METHODS``).
 
-    scenario: a Scenario, a built-in name or a path. initial: a start trajectory; by default the A*
-    path of the static map timed at the desired speed, with ``n_poses`` poses. options: fields of the
-    method's config dataclass. Raises ValueError on an unknown method or option, or an impossible start.
+    scenario: a Scenario, a built-in name or a path. initial: a start trajectory; by default
+    :func:`initial_path` with ``n_poses`` poses. options: settings of the method's config tree,
+    by dotted path or unique name (e.g. ``solver={"max_iter": 50}``, ``max_iter=50``,
+    ``**{"loop.n_rounds": 3}``). Raises TypeError / ValueError on bad arguments, before any work;
+    NoPathError when no initial path exists.
     """
     t_start = time.perf_counter()
-    if isinstance(scenario, str):
-        scenario = load_scenario(scenario)
+    scenario = _check_args(scenario, seed, n_poses, initial)
     config = make_config(method, options)
     timings: dict[str, float] = {}
-    if initial is None:
-        t0 = time.perf_counter()
-        initial = astar_trajectory(scenario, n_poses=n_poses)
-        timings["astar"] = time.perf_counter() - t0
-    else:
-        timings["astar"] = 0.0
-    out = METHODS[method].run(scenario, initial, seed, config)
+    t0 = time.perf_counter()
+    initial = initial_path(scenario, int(n_poses)) if initial is None else initial
+    timings["initial_path"] = time.perf_counter() - t0
+    out = METHODS[method].run(scenario, initial, int(seed), config)
     timings.update(out.timings)
     t0 = time.perf_counter()
     report = check_trajectory(scenario, out.trajectory)
+    misses = goal_misses(scenario, out.trajectory)
     timings["verification"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     problem = problem_from_scenario(scenario, out.trajectory.n)
     return PlanResult(
         method=method,
-        seed=seed,
+        seed=int(seed),
         scenario=scenario.name,
         trajectory=out.trajectory,
         initial=initial,
-        status=out.status.value,
+        status=plan_status(out.status, report.collision_free, not misses),
+        solver_status=out.status.value,
         converged=out.status.converged,
         collision=report,
+        goal_misses=misses,
         metrics=path_metrics(out.trajectory, desired_speed=scenario.ego.desired_speed),
         residuals=residuals(out.trajectory.poses, problem).as_dict(),
         timings=timings,
@@ -115,7 +273,7 @@ def plan(
         objective=out.objective,
         rounds=out.rounds,
         trace=out.trace,
-        config=dataclasses.asdict(config),
+        config=config_to_dict(config),
         message=out.message,
         field=out.field,
         extra=out.extra,

@@ -554,18 +554,37 @@ def save_scenario(scenario: Scenario, path) -> Path:
 
 
 def problem_from_scenario(
-    scenario: Scenario, n_poses: int = 100, start: tuple[float, float, float] | None = None
+    scenario: Scenario,
+    n_poses: int = 100,
+    start: tuple[float, float, float] | None = None,
+    start_speed: float | None = None,
+    t0: float = 0.0,
 ) -> Problem:
-    """The solver-facing problem (plain numbers) of ``scenario``, optionally from another start pose.
+    """The solver-facing problem (plain numbers) of ``scenario``.
 
-    start: (x m, y m, theta rad) to plan from instead of the scenario's start (continuous replanning).
+    start, start_speed: plan from this pose (x m, y m, theta rad) and speed (m/s) instead of the
+    scenario's (receding-horizon replanning); with ``start`` given and ``start_speed`` None the speed
+    is free. t0: the new start's time on the scenario's clock (s): the goal time window moves by it.
     """
-    s, g = scenario.start, scenario.goal
+    s, g, region, ego = scenario.start, scenario.goal, scenario.goal_region, scenario.ego
+    window = None
+    if region.time is not None:
+        lo, hi = region.time[0] - t0, region.time[1] - t0
+        if hi <= 0.0:
+            raise ValueError(f"the goal time window {list(region.time)} s has passed at t0 = {t0} s")
+        window = (max(lo, 0.0), hi)
     return Problem(
         start=start if start is not None else (s.x, s.y, s.theta),
         goal=(g.x, g.y, g.theta),
-        desired_speed=scenario.ego.desired_speed,
-        max_curvature=scenario.ego.max_curvature,
+        desired_speed=ego.desired_speed,
+        max_curvature=ego.max_curvature,
         bounds=tuple(scenario.bounds),
         n_poses=n_poses,
+        start_speed=start_speed if start is not None else s.v,
+        goal_box=(region.half_length, region.half_width, region.heading_tolerance),
+        time_window=window,
+        speed_window=region.speed,
+        rear_axle=ego.rear_axle,
+        max_curvature_rate=ego.max_curvature_rate,
+        t0=t0,
     )

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from formulations import terms
+from formulations import objective, terms
 from formulations.ops import TORCH
 from formulations.precondition import preconditioner
 from formulations.problem import Problem, Weights, residuals, trajectory_cost
@@ -47,7 +47,8 @@ from formulations.status import Status
 VELOCITY_MODES = ("equality", "max_speed")
 COLLISION_TIMES = ("uniform", "actual")
 DEFAULT_WEIGHTS = Weights()
-TERM_NAMES = ("dist", "col", "constr", "vel", "time", "curvature", "backward", "bounds")
+#: the baseline's loss terms in summation order: the collision term and objective.BASELINE_TERMS
+TERM_NAMES = ("col", *(t.name for t in objective.BASELINE_TERMS))
 
 
 class OnlineTrainer(Protocol):
@@ -191,27 +192,33 @@ def loss_terms(
     weights: Weights,
     config: AdamConfig,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """Unweighted loss terms by name (scalars), and the nonholonomic and velocity residuals (N - 1,)."""
+    """Unweighted loss terms by name (scalars), and the nonholonomic and velocity residuals (N - 1,).
+
+    The smooth terms and their multiplier terms come from :mod:`formulations.objective` (the list the
+    NLP and ``trajectory_cost`` compose too); the collision term is the field's mean softplus at one
+    random point ``u`` per segment.
+    """
     x, y, th, t = state.full()
     ops = TORCH
     n = x.shape[0]
+    tr = objective.Traj(x, y, th, t)
+    ctx = objective.context(problem, weights, config.angle_in_norm)
+    selected = tuple(term for term in objective.BASELINE_TERMS if config.dynamic or term.name not in _TIMED)
+    multipliers = {"constr": torch.as_tensor(state.lam_nh), "vel": torch.as_tensor(state.lam_vel)}
+    out = objective.lagrangian(ops, tr, ctx, selected, multipliers)
+    zero = torch.zeros((), dtype=x.dtype)
+    for name in _TIMED:
+        out.setdefault(name, zero)
     t_col = t if config.collision_times == "actual" else t[-1] * torch.arange(n, dtype=t.dtype) / (n - 1)
     pts = torch.stack(terms.segment_points(ops, x, y, th, t_col, u), dim=1)
+    out["col"] = terms.collision_penalty(ops, field(pts).to(x.dtype), weights.softplus_beta)
     nh = terms.nonholonomic_residual(ops, x, y, th)
     vel = terms.velocity_residual(ops, x, y, th, t, problem.desired_speed, config.angle_in_norm)
-    lam_nh = torch.as_tensor(state.lam_nh)
-    out = {
-        "dist": terms.smoothness(ops, x, y, th, weights.angle_weight),
-        "col": terms.collision_penalty(ops, field(pts).to(x.dtype), weights.softplus_beta),
-        "constr": terms.constraint_loss(ops, nh, lam_nh, weights.constr_quadratic),
-        "curvature": terms.hinge_squared(ops, terms.curvature_margin(ops, x, y, th, problem.max_curvature)),
-        "backward": terms.hinge_squared(ops, terms.forward_progress(ops, x, y, th)),
-        "bounds": terms.bounds_excess(ops, x, y, problem.bounds),
-    }
-    zero = torch.zeros((), dtype=x.dtype)
-    out["vel"] = terms.velocity_loss(ops, vel, torch.as_tensor(state.lam_vel)) if config.dynamic else zero
-    out["time"] = terms.time_regularisation(ops, t) if config.dynamic else zero
     return out, nh, vel
+
+
+#: the terms of the time-optimising (dynamic) baseline only; the static NFOMP variant has no times
+_TIMED = ("vel", "time")
 
 
 def _weighted(parts: dict[str, torch.Tensor], weights: Weights) -> torch.Tensor:

@@ -15,6 +15,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from formulations import interrupt
 from formulations.nlp import Nlp
 from formulations.result import SolveResult
 from formulations.status import Status, from_ipopt
@@ -38,7 +39,7 @@ class IpoptConfig:
     failed solve); costs one copy of z per iteration.
     """
 
-    max_iter: int = 500
+    max_iter: int = 200
     tol: float = 1e-8
     constr_viol_tol: float = 1e-8
     acceptable_tol: float = 1e-6
@@ -48,7 +49,7 @@ class IpoptConfig:
     linear_solver: str = "mumps"
     hessian: str = "exact"
     print_level: int = 0
-    max_wall_time: float = 60.0
+    max_wall_time: float = 10.0
     warm_mu_init: float = 1e-6
     warm_bound_push: float = 1e-6
     record_iterates: bool = True
@@ -93,11 +94,15 @@ def ipopt_options(config: IpoptConfig, warm: bool) -> dict[str, Any]:
 
 
 class _Recorder(ca.Callback):
-    """IPOPT intermediate callback: wall time and primal point of every iterate."""
+    """IPOPT intermediate callback: wall time (and, with ``keep_points``, primal point) of every iterate.
 
-    def __init__(self, nz: int, ng: int):
+    It also asks IPOPT to stop (returns 1) once ``formulations.interrupt`` has a request: the only way
+    to end an IPOPT solve early from Python, since CasADi swallows a KeyboardInterrupt raised here.
+    """
+
+    def __init__(self, nz: int, ng: int, keep_points: bool = True):
         ca.Callback.__init__(self)
-        self.nz, self.ng = nz, ng
+        self.nz, self.ng, self.keep_points = nz, ng, keep_points
         self.times: list[float] = []
         self.points: list[np.ndarray] = []
         self.t0 = 0.0
@@ -130,8 +135,9 @@ class _Recorder(ca.Callback):
 
     def eval(self, arg):
         self.times.append(time.perf_counter() - self.t0)
-        self.points.append(np.asarray(arg[0].full()).reshape(-1))
-        return [0]
+        if self.keep_points:
+            self.points.append(np.asarray(arg[0].full()).reshape(-1))
+        return [1 if interrupt.requested() else 0]
 
 
 def _solver(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[ca.Function, _Recorder | None]:
@@ -142,11 +148,10 @@ def _solver(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[ca.Function, _Re
             # our own Hessian: the analytic part's SX Hessian plus J_P' H_field J_P; CasADi's generic
             # one through the MX graph took ~5.7 ms a call (this ~2 ms) and 0.3 s to build
             opts["hess_lag"] = nlp.hess_lag_fn
-        rec = None
-        if config.record_iterates:
-            rec = _Recorder(nlp.nz, nlp.ng)
-            opts["iteration_callback"] = rec
-        solver = ca.nlpsol("ipopt", "ipopt", {"x": nlp.z, "f": nlp.f_expr, "g": nlp.g_expr}, opts)
+        rec = _Recorder(nlp.nz, nlp.ng, keep_points=config.record_iterates)  # also the Ctrl-C check
+        opts["iteration_callback"] = rec
+        problem = {"x": nlp.z, "p": nlp.p_sym, "f": nlp.f_expr, "g": nlp.g_expr}
+        solver = ca.nlpsol("ipopt", "ipopt", problem, opts)
         nlp.cache[key] = (solver, rec)  # the recorder must live as long as the solver
     return nlp.cache[key]
 
@@ -194,6 +199,7 @@ def solve(
         raise ValueError(f"start point must have {nlp.nz} entries, got {x0.size}")
     args = {
         "x0": np.clip(x0, nlp.lbz, nlp.ubz),
+        "p": nlp.p_value,
         "lbx": nlp.lbz,
         "ubx": nlp.ubz,
         "lbg": nlp.lbg,
@@ -205,7 +211,8 @@ def solve(
     if rec is not None:
         rec.reset()
     t0 = time.perf_counter()
-    sol = solver(**args)
+    with interrupt.deferring():  # Ctrl-C stops IPOPT at its next iteration, then raises KeyboardInterrupt
+        sol = solver(**args)
     seconds = time.perf_counter() - t0
     stats = solver.stats()
     status = from_ipopt(str(stats.get("return_status", "")))

@@ -1,49 +1,55 @@
-"""The DNFOMP trajectory problem as a nonlinear program (CasADi), shared by IPOPT and SQP.
+"""The DNFOMP trajectory problem as a parametric nonlinear program (CasADi), shared by IPOPT and SQP.
 
-Contract (stable; ``formulations.ipopt`` and ``formulations.sqp_osqp`` code against it)::
+Contract (``formulations.ipopt`` and ``formulations.sqp_osqp`` code against it)::
 
-    nlp = build_nlp(problem, weights, field_fn, config)   # -> Nlp
-    z = nlp.pack(poses)            # poses (N, 4) -> z (nz,); start/goal pose taken from the problem
-    poses = nlp.unpack(z)          # z (nz,) -> (N, 4) with the fixed start (t = 0) and goal pose
-    nlp.f(z) -> 1 x 1              # objective
+    nlp = build_nlp(problem, weights, field_fn, config)   # -> Nlp, for the problem's structure
+    nlp = nlp.with_problem(other)  # same structure, other start / goal / windows: no rebuild
+    z = nlp.pack(poses)            # poses (N, 4) -> z (nz,); the start pose is the problem's
+    poses = nlp.unpack(z)          # z (nz,) -> (N, 4) with the fixed start at t = 0
+    nlp.f(z) -> 1 x 1              # objective (at the current parameters nlp.p)
     nlp.g(z) -> ng x 1             # constraints, lbg <= g <= ubg
-    nlp.grad_f(z) -> nz x 1
-    nlp.jac_g(z) -> ng x nz        # sparse
-    nlp.hess_gn(z) -> nz x nz      # sparse, PSD Gauss-Newton Hessian of f (lower+upper stored)
+    nlp.grad_f(z), nlp.jac_g(z), nlp.hess_gn(z), nlp.residual(z)
     nlp.lbz, nlp.ubz (nz,), nlp.lbg, nlp.ubg (ng,)   # numpy float64, +-inf where unbounded
-    nlp.g_slices: {"nonholonomic", "velocity", "curvature", "forward", "dt", ["acceleration"],
-                   ["collision"]} -> slice
+    nlp.z, nlp.p_sym, nlp.f_expr, nlp.g_expr, nlp.p  # for solvers that take parameters (IPOPT)
+    nlp.g_slices: block name -> slice
 
-Variables ``z``: the interior poses, pose-major ``[x_1, y_1, theta_1, t_1, ..., x_{N-2}, ..., t_{N-2}]``,
-then the free goal time ``T`` (so ``nz = 4 (N - 2) + 1``). The start pose, ``t_0 = 0`` and the goal pose
-are constants. ``x, y`` are bounded by the map, times by ``[dt_min, inf)``.
+Variables ``z``: the interior poses and the final pose, pose-major ``[x_1, y_1, theta_1, t_1, ...,
+x_{N-1}, y_{N-1}, theta_{N-1}, T]`` (``nz = 4 (N - 1)``); the final pose is a variable that the
+``goal`` constraint block ties to the goal region (an equality for a point goal). Parameters ``p``
+(:data:`PARAMETERS`): start pose, goal pose, start speed and ``t0`` (the start's time on the
+obstacles' clock), then whatever the field function reads (``field_params``). So one NLP serves every
+start, goal, goal region and time window of the same structure: what changes between solves are
+parameter values and bounds (``Nlp.with_problem``), not the expression graph. The structure is
+(number of poses, desired speed, curvature limit, reference-point offset, whether a curvature-rate
+bound exists), the weights and the config.
 
-Objective, written as ``f = 0.5 ||r(z)||^2 + sum_j c_j softplus_beta(F_j(z))`` (that split is what the
-Gauss-Newton Hessian ``J_r^T J_r + sum_j c_j softplus_beta''(F_j) grad F_j grad F_j^T`` uses)::
+Objective ``f = 0.5 ||r(z)||^2 + sum_j c_j softplus_beta(F_j)``: the terms of
+:func:`formulations.objective.objective_terms` (the same list ``trajectory_cost`` and the Adam
+baseline compose), written as a least-squares residual for the Gauss-Newton Hessian, plus the
+collision penalty (penalty mode).
 
-    w_dist L_dist + w_time L_time  [+ w_vel mean(delta_vel^2) in max_speed mode]
-                                   [+ w_col mean(softplus_beta(F)) in penalty mode]
+Constraints (blocks of ``g`` in this order; kinematic blocks at the reference point ``rear_axle``
+behind the footprint centre, which is where the single-track model's non-holonomic condition holds):
 
-with the terms of :mod:`formulations.terms` (the same the Adam baseline uses), so at a feasible point
-``f`` equals ``formulations.problem.trajectory_cost`` (plus the collision term in penalty mode).
+- ``nonholonomic``: sideways slip ``delta_nh = 0`` per segment.
+- ``velocity``: ``equality``: ``delta_vel = 0`` (the paper, pins the speed); ``max_speed``:
+  ``v_e dt - |dp| >= 0`` (a speed limit; the desired speed is tracked in the objective).
+- ``curvature``: the chord condition (turning radius at least 1/kappa_max); ``forward``: no reversing;
+  ``dt``: ``t_{i+1} - t_i >= dt_min``.
+- ``acceleration`` (unless ``accel_limit`` is None): ``|dv/dt| <= accel_limit`` between segments.
+- ``curvature_rate`` (when the problem has a curvature-rate bound): ``|dkappa/dt| <=`` the bound.
+- ``start_speed`` (2 rows): the first segment's mean speed is within ``accel_limit dt_0 / 2`` of the
+  recorded start speed (free when the problem has none).
+- ``goal`` (3 rows): the final pose in the goal's frame, along / across / heading, within the goal
+  box (zeros: an equality).
+- ``goal_speed`` (2 rows): the last segment's speed within the speed window (free when none).
+- ``collision`` (constraint mode only): the field's logits ``F <= -collision_margin``.
+Variable bounds: x, y within the map, times ``>= dt_min``, the arrival time in the time window.
 
-Constraints (blocks of ``g`` in this order, each one entry per segment unless said otherwise):
-
-- ``nonholonomic``: the sideways slip ``delta_nh = 0``.
-- ``velocity``: ``equality``: the paper's ``delta_vel = v_e dt - |(dx, dy, dtheta)| = 0`` (pins the speed);
-  ``max_speed``: ``speed_margin = v_e dt - |(dx, dy)| >= 0`` (the car may brake; the desired speed is
-  tracked in the objective).
-- ``curvature``: the chord condition ``curvature_margin >= 0`` (turning radius at least 1/kappa_max).
-- ``forward``: forward progress along the mean heading ``>= 0`` (no reversing, no cusps).
-- ``dt``: ``t_{i+1} - t_i >= dt_min``.
-- ``acceleration`` (unless ``accel_limit`` is None): ``|dv/dt| <= accel_limit`` between consecutive
-  segments (N - 2 entries).
-- ``collision`` (constraint mode only): the field's logit ``F <= -collision_margin`` at every interior
-  pose and at the points at fractions ``segment_u`` along every segment (``n_field_points`` of them,
-  the ``k`` to pass to ``field.to_casadi``).
-
-The analytic part is an SX function (fast derivatives); the field is called on MX, because the fast
-field export is a ``casadi.Callback`` and only MX graphs can call one.
+The field function maps ``P`` (4 x k: the poses 1..N-1 and ``len(segment_u)`` points on every
+segment, times on the obstacles' clock) and, when it has a second input, the field parameters to
+logits (1 x m). The analytic part is an SX function (fast derivatives); the field is called on MX,
+because a fast field export is a ``casadi.Callback`` and only MX graphs can call one.
 """
 
 from __future__ import annotations
@@ -55,12 +61,15 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from formulations import terms
+from formulations import objective, terms
 from formulations.ops import CASADI
 from formulations.problem import Problem, Weights
 
 VELOCITY_MODES = ("equality", "max_speed")
 COLLISION_MODES = ("constraint", "penalty", "none")
+#: the analytic parameters, in order; the field's parameters follow them in ``p``
+PARAMETERS = ("start_x", "start_y", "start_theta", "goal_x", "goal_y", "goal_theta", "start_speed", "t0",
+              "goal_speed_min", "goal_speed_max")
 
 
 @dataclass(frozen=True)
@@ -69,7 +78,8 @@ class NlpConfig:
 
     velocity: "max_speed" (default: v_e is a speed limit, tracked in the objective, so the car can
     brake for an obstacle) or "equality" (the paper's delta_vel = 0, the speed pinned to v_e).
-    collision: "constraint" (F <= -collision_margin), "penalty" (softplus in the objective) or "none".
+    collision: "penalty" (softplus of the field's logit in the objective; default, more reliable than
+    the constraint in the benchmark), "constraint" (F <= -collision_margin) or "none".
     collision_margin: logit units below the decision boundary (1.0 is a collision probability of 0.27).
     segment_u: fractions along each segment where the field is also evaluated (0 < u < 1).
     dt_min: smallest time step, s. angle_in_norm: dtheta inside the paper's velocity residual.
@@ -80,7 +90,7 @@ class NlpConfig:
     """
 
     velocity: str = "max_speed"
-    collision: str = "constraint"
+    collision: str = "penalty"
     collision_margin: float = 1.0
     segment_u: tuple[float, ...] = (0.5,)
     dt_min: float = 1e-2
@@ -92,63 +102,124 @@ class NlpConfig:
             raise ValueError(f"velocity must be one of {VELOCITY_MODES}, got {self.velocity!r}")
         if self.collision not in COLLISION_MODES:
             raise ValueError(f"collision must be one of {COLLISION_MODES}, got {self.collision!r}")
-        if not all(0.0 < float(u) < 1.0 for u in self.segment_u):
+        if not self.segment_u or not all(0.0 < float(u) < 1.0 for u in self.segment_u):
             raise ValueError(f"segment_u must be fractions strictly between 0 and 1, got {self.segment_u}")
         if not self.dt_min > 0:
             raise ValueError(f"dt_min must be a positive number of seconds, got {self.dt_min}")
         if self.accel_limit is not None and not self.accel_limit > 0:
             raise ValueError(f"accel_limit must be positive (m/s^2) or None, got {self.accel_limit}")
+        if not self.collision_margin >= 0:
+            raise ValueError(f"collision_margin must be >= 0 (logit units), got {self.collision_margin}")
+
+
+def structure(problem: Problem) -> tuple:
+    """What of a problem is baked into the expression graph; problems with equal structures share an NLP."""
+    return (
+        problem.n_poses,
+        problem.desired_speed,
+        problem.max_curvature,
+        problem.rear_axle,
+        problem.max_curvature_rate is not None,
+    )
 
 
 @dataclass(frozen=True)
 class AnalyticPart:
-    """The field-independent part of an NLP: SX functions of z, bounds and the constraint layout.
+    """The field-independent part of an NLP: SX functions of (z, p), the constraint layout.
 
-    Built once per (problem, weights, config) and shared by every NLP that only swaps the field:
-    CasADi caches the derivatives of a Function inside it, so the next solver instance on the same
-    part skips the (dominant) derivative generation.
+    Built once per structure, weights and config and shared by every NLP that only swaps the field
+    or the problem: CasADi caches the derivatives of a Function inside it, so the next solver
+    instance on the same part skips the (dominant) derivative generation.
     """
 
-    problem: Problem
+    structure: tuple
     weights: Weights
     config: NlpConfig
     nz: int
-    functions: (
-        ca.Function
-    )  # z -> (f, g, r, P): smooth objective, analytic constraints, LS residual, field points
-    jac_r: ca.Function  # z -> dr/dz (sparse)
-    hess_lag: ca.Function  # (z, lam_f, lam_g) -> Hessian of lam_f f + lam_g' g of the analytic part
-    jac_p: ca.Function  # z -> d vec(P) / dz (sparse; P is piecewise linear in z, so this is its whole story)
+    functions: ca.Function  # (z, p) -> (f, g, r, P): smooth objective, constraints, LS residual, points
+    jac_r: ca.Function  # (z, p) -> dr/dz (sparse)
+    hess_lag: ca.Function  # (z, p, lam_f, lam_g) -> Hessian of lam_f f + lam_g' g of the analytic part
+    jac_p: ca.Function  # (z, p) -> d vec(P) / dz (sparse; P is piecewise linear in z)
     g_slices: dict[str, slice]
-    lbg: np.ndarray
-    ubg: np.ndarray
-    lbz: np.ndarray
-    ubz: np.ndarray
     n_field_points: int
+
+    @property
+    def n_poses(self) -> int:
+        return int(self.structure[0])
+
+
+def _bounds(problem: Problem, part: AnalyticPart) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(lbz, ubz, lbg, ubg) of ``problem`` for the analytic blocks of ``part``."""
+    config, n = part.config, problem.n_poses
+    inf = np.inf
+    xmin, ymin, xmax, ymax = problem.bounds
+    lbz = np.tile([xmin, ymin, -inf, config.dt_min], n - 1)
+    ubz = np.tile([xmax, ymax, inf, inf], n - 1)
+    t_lo, t_hi = config.dt_min * (n - 1), inf
+    if problem.time_window is not None:
+        t_lo, t_hi = max(t_lo, problem.time_window[0]), problem.time_window[1]
+        if t_hi < t_lo:
+            raise ValueError(
+                f"time_window ends at {t_hi} s, before the shortest plan of {n} poses ({t_lo:.3f} s)"
+            )
+    lbz[-1], ubz[-1] = t_lo, t_hi
+    half_l, half_w, tol = problem.goal_box
+    a = config.accel_limit
+    free_start = problem.start_speed is None
+    speeds = problem.speed_window
+    ranges = {
+        "nonholonomic": (0.0, 0.0),
+        "velocity": (0.0, 0.0) if config.velocity == "equality" else (0.0, inf),
+        "curvature": (0.0, inf),
+        "forward": (0.0, inf),
+        "dt": (config.dt_min, inf),
+        "acceleration": (-a if a else -inf, a if a else inf),
+        "curvature_rate": (-(problem.max_curvature_rate or inf), problem.max_curvature_rate or inf),
+        "start_speed": (-inf if free_start else 0.0, inf),
+        "goal": None,
+        "goal_speed": (-inf if speeds is None else 0.0, inf),
+    }
+    ng = max(sl.stop for sl in part.g_slices.values())
+    lbg, ubg = np.zeros(ng), np.zeros(ng)
+    for name, sl in part.g_slices.items():
+        if name == "goal":
+            lo, hi = np.array([-half_l, -half_w, -tol]), np.array([half_l, half_w, tol])
+        else:
+            lo, hi = ranges[name]
+        lbg[sl], ubg[sl] = lo, hi
+    return lbz, ubz, lbg, ubg
+
+
+def _parameters(problem: Problem) -> np.ndarray:
+    v0 = 0.0 if problem.start_speed is None else problem.start_speed
+    v_lo, v_hi = (0.0, 0.0) if problem.speed_window is None else problem.speed_window
+    return np.array([*problem.start, *problem.goal, v0, problem.t0, v_lo, v_hi], dtype=float)
 
 
 @dataclass
 class Nlp:
-    """A built NLP; see the module docstring for the meaning of every field.
-
-    The derivative functions (grad_f, jac_g, hess_gn) are built on first use.
-    """
+    """A built NLP at one problem's parameters and bounds; see the module docstring."""
 
     analytic: AnalyticPart
+    problem: Problem
     z: ca.MX
+    p_sym: ca.MX
     f_expr: ca.MX
     g_expr: ca.MX
     h_gn_expr: ca.MX
+    p: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
     g_slices: dict[str, slice]
     lbz: np.ndarray
     ubz: np.ndarray
+    problem_lbz: np.ndarray  # the problem's own variable bounds (lbz/ubz may be a trust region inside)
+    problem_ubz: np.ndarray
     field_fn: Any = None
+    field_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
     hess_lag_fn: Any = None  # (x, p, lam_f, lam_g) -> triu Hessian of the Lagrangian, for IPOPT's hess_lag
-    cache: dict[str, Any] = field(default_factory=dict)  # per-NLP solver instances (formulations.ipopt)
+    cache: dict[str, Any] = field(default_factory=dict)  # derived Functions and solver instances
 
-    problem = property(lambda self: self.analytic.problem)
     weights = property(lambda self: self.analytic.weights)
     config = property(lambda self: self.analytic.config)
     nz = property(lambda self: self.analytic.nz)
@@ -162,11 +233,23 @@ class Nlp:
     def n_poses(self) -> int:
         return self.problem.n_poses
 
+    @property
+    def p_value(self) -> np.ndarray:
+        """All parameter values: the analytic ones, then the field's."""
+        return np.concatenate([self.p, self.field_params])
+
     def _fn(self, name: str, expr_fn) -> ca.Function:
+        """``name``(z) at the current parameters (the (z, p) Function is built once and shared)."""
         key = ("fn", name)
         if key not in self.cache:
-            self.cache[key] = ca.Function(name, [self.z], [expr_fn()])
-        return self.cache[key]
+            self.cache[key] = ca.Function(name, [self.z, self.p_sym], [expr_fn()])
+        full = self.cache[key]
+        pv = self.p_value
+        sub = ("fn_at", name, pv.tobytes())
+        if sub not in self.cache:
+            zs = ca.MX.sym("z", self.nz)
+            self.cache[sub] = ca.Function(name, [zs], [full(zs, ca.DM(pv))])
+        return self.cache[sub]
 
     @property
     def f(self) -> ca.Function:
@@ -191,7 +274,31 @@ class Nlp:
     @property
     def residual(self) -> ca.Function:
         """z -> r, the least-squares residual of the objective (0.5 ||r||^2 is its smooth part)."""
-        return self._fn("residual", lambda: self.analytic.functions(self.z)[2])
+        return self._fn("residual", lambda: self.analytic.functions(self.z, self.p_sym[: len(PARAMETERS)])[2])
+
+    def with_problem(self, problem: Problem) -> Nlp:
+        """The same NLP (expression graph, derivatives, solver instances) for another problem of the
+        same structure: new parameters and bounds. ValueError when the structure differs."""
+        if structure(problem) != self.analytic.structure:
+            raise ValueError(
+                f"problem structure {structure(problem)} differs from the NLP's {self.analytic.structure}; "
+                "build a new NLP"
+            )
+        lbz, ubz, lbg_an, ubg_an = _bounds(problem, self.analytic)
+        n_an = lbg_an.size
+        lbg, ubg = self.lbg.copy(), self.ubg.copy()
+        lbg[:n_an], ubg[:n_an] = lbg_an, ubg_an
+        return dataclasses.replace(
+            self, problem=problem, p=_parameters(problem), lbg=lbg, ubg=ubg, lbz=lbz, ubz=ubz,
+            problem_lbz=lbz, problem_ubz=ubz, cache=self.cache,
+        )
+
+    def with_field_params(self, values: np.ndarray) -> Nlp:
+        """The same NLP with other values of the field's parameters (e.g. obstacle trajectories)."""
+        v = np.asarray(values, dtype=float).reshape(-1)
+        if v.size != self.field_params.size:
+            raise ValueError(f"the field takes {self.field_params.size} parameters, got {v.size}")
+        return dataclasses.replace(self, field_params=v, cache=self.cache)
 
     def with_trust_region(self, z: np.ndarray, radius: np.ndarray) -> Nlp:
         """The same NLP with the variable bounds narrowed to ``z +- radius`` (both (nz,), inf = free).
@@ -201,30 +308,30 @@ class Nlp:
         z, radius = np.asarray(z, dtype=float).reshape(-1), np.asarray(radius, dtype=float).reshape(-1)
         if z.size != self.nz or radius.size != self.nz or np.any(radius <= 0):
             raise ValueError(f"z and radius need {self.nz} entries, radius > 0")
-        lo = np.maximum(self.analytic.lbz, z - radius)
-        hi = np.minimum(self.analytic.ubz, z + radius)
+        lo = np.maximum(self.problem_lbz, z - radius)
+        hi = np.minimum(self.problem_ubz, z + radius)
         return dataclasses.replace(self, lbz=lo, ubz=np.maximum(hi, lo), cache=self.cache)
 
-    def with_field(self, field_fn: ca.Function | None) -> Nlp:
+    def with_field(self, field_fn: ca.Function | None, field_params: np.ndarray | None = None) -> Nlp:
         """The same NLP with another field (same k), reusing the analytic part and its derivatives."""
-        return build_nlp(self.problem, self.weights, field_fn, self.config, analytic=self.analytic)
+        new = build_nlp(self.problem, self.weights, field_fn, self.config, analytic=self.analytic,
+                        field_params=field_params)
+        return dataclasses.replace(new, lbz=self.lbz, ubz=self.ubz)
 
     def pack(self, poses: np.ndarray) -> np.ndarray:
-        """(N, 4) poses -> z (nz,). The end poses of ``poses`` are ignored, except the goal time."""
+        """(N, 4) poses -> z (nz,). The first pose of ``poses`` is ignored (the start is a parameter)."""
         p = np.asarray(poses, dtype=float)
         if p.shape != (self.n_poses, 4):
             raise ValueError(f"poses must have shape ({self.n_poses}, 4), got {p.shape}")
-        return np.concatenate([p[1:-1].reshape(-1), p[-1:, 3]])
+        return pack(p)
 
     def unpack(self, z: Any) -> np.ndarray:
-        """z (nz,) -> (N, 4) poses with the fixed start (t = 0) and the fixed goal pose."""
+        """z (nz,) -> (N, 4) poses with the fixed start (t = 0)."""
         v = np.asarray(z, dtype=float).reshape(-1)
         if v.size != self.nz:
             raise ValueError(f"z must have {self.nz} entries, got {v.size}")
-        s, gl = self.problem.start, self.problem.goal
-        first = np.array([[s[0], s[1], s[2], 0.0]])
-        last = np.array([[gl[0], gl[1], gl[2], v[-1]]])
-        return np.vstack([first, v[:-1].reshape(-1, 4), last])
+        s = self.problem.start
+        return np.vstack([[s[0], s[1], s[2], 0.0], v.reshape(-1, 4)])
 
     def violation(self, z: np.ndarray) -> float:
         """Largest violation of any constraint or variable bound at z (units of each block)."""
@@ -234,154 +341,154 @@ class Nlp:
         return float(max(np.max(p) for p in parts))
 
 
+def pack(poses: np.ndarray) -> np.ndarray:
+    """(N, 4) poses -> z (4 (N - 1),): every pose but the start, pose-major."""
+    p = np.asarray(poses, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 4 or p.shape[0] < 3:
+        raise ValueError(f"poses must have shape (N, 4) with N >= 3, got {p.shape}")
+    return p[1:].reshape(-1).copy()
+
+
 def n_field_points(problem: Problem, config: NlpConfig) -> int:
-    """k of the field function: interior poses plus ``len(segment_u)`` points on each segment."""
+    """k of the field function: the poses 1..N-1 plus ``len(segment_u)`` points on each segment."""
     if config.collision == "none":
         return 0
-    n = problem.n_poses
-    return (n - 2) + len(config.segment_u) * (n - 1)
+    return (problem.n_poses - 1) * (1 + len(config.segment_u))
 
 
-def _trajectory_vectors(problem: Problem, z: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """Full x, y, theta, t column vectors (length N) from z, with the fixed end poses."""
-    interior = ca.reshape(z[:-1], 4, problem.n_poses - 2)  # column j is pose j + 1
-    s, g = problem.start, problem.goal
-    rows = []
-    for k, (a, b) in enumerate(zip((s[0], s[1], s[2], 0.0), (g[0], g[1], g[2], None), strict=True)):
-        end = z[-1] if b is None else ca.SX(b)
-        rows.append(ca.vertcat(ca.SX(a), interior[k, :].T, end))
-    return tuple(rows)
+def _trajectory_vectors(n: int, z: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Full x, y, theta, t column vectors (length N) from z and the start parameters."""
+    poses = ca.reshape(z, 4, n - 1)  # column j is pose j + 1
+    starts = (p[0], p[1], p[2], ca.SX(0.0))
+    return tuple(ca.vertcat(starts[k], poses[k, :].T) for k in range(4))
 
 
-def _field_points(x, y, th, t, config: NlpConfig) -> ca.SX:
-    """4 x k pose matrix where the field is evaluated: interior poses, then each u's segment points."""
-    cols = [ca.horzcat(x[1:-1], y[1:-1], th[1:-1], t[1:-1])]
+def _field_points(x, y, th, t, t0, config: NlpConfig) -> ca.SX:
+    """4 x k pose matrix where the field is evaluated: poses 1..N-1, then each u's segment points;
+    times on the obstacles' clock (t + t0)."""
+    cols = [ca.horzcat(x[1:], y[1:], th[1:], t[1:] + t0)]
     for u in config.segment_u:
-        cols.append(ca.horzcat(*terms.segment_points(CASADI, x, y, th, t, float(u))))
+        sx, sy, sth, st = terms.segment_points(CASADI, x, y, th, t, float(u))
+        cols.append(ca.horzcat(sx, sy, sth, st + t0))
     return ca.vertcat(*cols).T
 
 
-def _least_squares(problem: Problem, weights: Weights, config: NlpConfig, x, y, th, t) -> ca.SX:
-    """r with 0.5 ||r||^2 = the smooth part of the objective (checked against the terms in tests)."""
-    m = problem.n_poses - 1
-    dth = weights.angle_weight * terms.heading_steps(CASADI, th)
-    r = [np.sqrt(2 * weights.dist) * v for v in (terms.diff(x), terms.diff(y), dth)]
-    r.append(np.sqrt(2 * weights.time / m) * terms.diff(t))
-    if config.velocity == "max_speed":
-        vel = terms.velocity_residual(CASADI, x, y, th, t, problem.desired_speed, config.angle_in_norm)
-        r.append(np.sqrt(2 * weights.vel / m) * vel)
-    return ca.vertcat(*r)
-
-
-def _objective_terms(problem: Problem, weights: Weights, config: NlpConfig, x, y, th, t) -> ca.SX:
-    """The smooth objective written with the shared terms (what the baseline minimises, at lambda = 0)."""
-    f = weights.dist * terms.smoothness(CASADI, x, y, th, weights.angle_weight)
-    f = f + weights.time * terms.time_regularisation(CASADI, t)
-    if config.velocity == "max_speed":
-        vel = terms.velocity_residual(CASADI, x, y, th, t, problem.desired_speed, config.angle_in_norm)
-        f = f + weights.vel * terms.velocity_loss(CASADI, vel)
-    return f
-
-
-def _constraint_blocks(
-    problem: Problem, config: NlpConfig, x, y, th, t
-) -> list[tuple[str, ca.SX, float, float]]:
-    """(name, expression, lower, upper) of every analytic constraint block."""
+def _constraint_blocks(struct: tuple, config: NlpConfig, x, y, th, t, p) -> list[tuple[str, ca.SX]]:
+    """(name, expression) of every analytic constraint block, in order (bounds: ``_bounds``)."""
+    _, speed, kappa, rear, has_rate = struct
+    xr, yr = terms.reference_point(CASADI, x, y, th, rear)
     if config.velocity == "equality":
-        delta = terms.velocity_residual(CASADI, x, y, th, t, problem.desired_speed, config.angle_in_norm)
-        vel = (delta, 0.0, 0.0)
+        vel = terms.velocity_residual(CASADI, xr, yr, th, t, speed, config.angle_in_norm)
     else:
-        vel = (terms.speed_margin(CASADI, x, y, t, problem.desired_speed), 0.0, np.inf)
-    return [
-        ("nonholonomic", terms.nonholonomic_residual(CASADI, x, y, th), 0.0, 0.0),
-        ("velocity", *vel),
-        ("curvature", terms.curvature_margin(CASADI, x, y, th, problem.max_curvature), 0.0, np.inf),
-        ("forward", terms.forward_progress(CASADI, x, y, th), 0.0, np.inf),
-        ("dt", terms.diff(t), config.dt_min, np.inf),
-    ] + (
-        []
-        if config.accel_limit is None
-        else [("acceleration", terms.longitudinal_acceleration(CASADI, x, y, t), -config.accel_limit,
-               config.accel_limit)]
+        vel = terms.speed_margin(CASADI, xr, yr, t, speed)
+    blocks = [
+        ("nonholonomic", terms.nonholonomic_residual(CASADI, xr, yr, th)),
+        ("velocity", vel),
+        ("curvature", terms.curvature_margin(CASADI, xr, yr, th, kappa)),
+        ("forward", terms.forward_progress(CASADI, xr, yr, th)),
+        ("dt", terms.diff(t)),
+    ]
+    if config.accel_limit is not None:
+        blocks.append(("acceleration", terms.longitudinal_acceleration(CASADI, xr, yr, t)))
+    if has_rate:
+        blocks.append(("curvature_rate", terms.curvature_rate(CASADI, xr, yr, th, t)))
+    # the first segment starts at the recorded speed v0 and changes within the acceleration bound:
+    # | |dp_0| - v0 dt_0 | <= a dt_0^2 / 2 (an equality |dp_0| = v0 dt_0 without a bound)
+    step = terms.step_length(CASADI, xr, yr)
+    dt = terms.diff(t)
+    v0, a = p[6], config.accel_limit or 0.0
+    slack = 0.5 * a * dt[0] ** 2
+    blocks.append(("start_speed", ca.vertcat(step[0] - v0 * dt[0] + slack, v0 * dt[0] + slack - step[0])))
+    # the final pose in the goal's frame: along, across, heading (the goal box bounds them)
+    c, s = ca.cos(p[5]), ca.sin(p[5])
+    ex, ey = x[-1] - p[3], y[-1] - p[4]
+    blocks.append(("goal", ca.vertcat(c * ex + s * ey, -s * ex + c * ey, th[-1] - p[5])))
+    # the last segment's speed within [p_8, p_9]: |dp| - v_min dt >= 0, v_max dt - |dp| >= 0
+    blocks.append(("goal_speed", ca.vertcat(step[-1] - p[8] * dt[-1], p[9] * dt[-1] - step[-1])))
+    return blocks
+
+
+def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> AnalyticPart:
+    """The field-independent SX part of the NLP (see :class:`AnalyticPart`)."""
+    struct = structure(problem)
+    n = problem.n_poses
+    k = n_field_points(problem, config)
+    nz = 4 * (n - 1)
+    zs, ps = ca.SX.sym("z", nz), ca.SX.sym("p", len(PARAMETERS))
+    x, y, th, t = _trajectory_vectors(n, zs, ps)
+    blocks = _constraint_blocks(struct, config, x, y, th, t, ps)
+    xr, yr = terms.reference_point(CASADI, x, y, th, problem.rear_axle)
+    # smoothness and time regularisation on the footprint centre (the paper), speed at the reference point
+    tr = objective.Traj(x, y, th, t)
+    ctx = objective.context(problem, weights, config.angle_in_norm)
+    selected = objective.objective_terms(config.velocity == "equality")
+    kin = objective.Traj(xr, yr, th, t)
+    parts = [(term, kin if term.name == "vel" else tr) for term in selected]
+    f_sx = sum(getattr(weights, term.name) * objective.losses(CASADI, traj, ctx, (term,))[term.name]
+               for term, traj in parts)
+    r_sx = ca.vertcat(*(objective.least_squares(CASADI, traj, ctx, weights, (term,)) for term, traj in parts))
+    pts = _field_points(x, y, th, t, ps[PARAMETERS.index("t0")], config) if k else ca.SX(4, 0)
+    g_sx = ca.vertcat(*(b[1] for b in blocks))
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_sx.numel())
+    hess_sx = ca.hessian(lam_f * f_sx + ca.dot(lam_g, g_sx), zs)[0]
+    slices, start = {}, 0
+    for name, expr in blocks:
+        m = int(expr.numel())
+        slices[name] = slice(start, start + m)
+        start += m
+    return AnalyticPart(
+        structure=struct,
+        weights=weights,
+        config=config,
+        nz=nz,
+        functions=ca.Function("analytic", [zs, ps], [f_sx, g_sx, r_sx, pts], ["z", "p"],
+                              ["f", "g", "r", "P"]),
+        jac_r=ca.Function("jac_r", [zs, ps], [ca.jacobian(r_sx, zs)]),
+        hess_lag=ca.Function("hess_lag_analytic", [zs, ps, lam_f, lam_g], [hess_sx]),
+        jac_p=ca.Function("jac_p", [zs, ps], [ca.jacobian(ca.vec(pts), zs)]),
+        g_slices=slices,
+        n_field_points=k,
     )
 
 
-def _variable_bounds(problem: Problem, config: NlpConfig) -> tuple[np.ndarray, np.ndarray]:
-    xmin, ymin, xmax, ymax = problem.bounds
-    n_int = problem.n_poses - 2
-    lo = np.tile([xmin, ymin, -np.inf, config.dt_min], n_int)
-    hi = np.tile([xmax, ymax, np.inf, np.inf], n_int)
-    return np.append(lo, config.dt_min * (problem.n_poses - 1)), np.append(hi, np.inf)
+def _field_call(field_fn: ca.Function, pts: ca.MX, q: ca.MX) -> ca.MX:
+    """The field's logits (m x 1) at the points, with its parameters when it takes them."""
+    out = field_fn(pts) if field_fn.n_in() == 1 else field_fn(pts, q)
+    return ca.vec(out)
 
 
-def _check_field(field_fn: Any, k: int, config: NlpConfig) -> None:
+def _check_field(field_fn: Any, k: int, n_q: int, config: NlpConfig) -> None:
     if config.collision == "none":
         return
     if field_fn is None:
         raise ValueError(
             f"collision={config.collision!r} needs a field function; pass one or use collision='none'"
         )
-    if field_fn.n_in() != 1 or field_fn.size_in(0) != (4, k) or field_fn.size_out(0) != (1, k):
+    if field_fn.n_in() not in (1, 2) or field_fn.size_in(0) != (4, k):
         raise ValueError(
-            f"field_fn must map 4 x {k} poses to 1 x {k} logits (field.to_casadi(model, k={k})), "
-            f"got {field_fn.size_in(0)} -> {field_fn.size_out(0)}"
+            f"field_fn must map 4 x {k} poses (and optionally its parameters) to logits "
+            f"(field.to_casadi(model, k={k})), got inputs "
+            f"{[field_fn.size_in(i) for i in range(field_fn.n_in())]}"
         )
+    if field_fn.n_in() == 2 and field_fn.numel_in(1) != n_q:
+        raise ValueError(f"field_fn's parameter input has {field_fn.numel_in(1)} entries, field_params {n_q}")
 
 
-def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> AnalyticPart:
-    """The field-independent SX part of the NLP (see :class:`AnalyticPart`)."""
-    k = n_field_points(problem, config)
-    nz = 4 * (problem.n_poses - 2) + 1
-    zs = ca.SX.sym("z", nz)
-    x, y, th, t = _trajectory_vectors(problem, zs)
-    blocks = _constraint_blocks(problem, config, x, y, th, t)
-    r_sx = _least_squares(problem, weights, config, x, y, th, t)
-    pts = _field_points(x, y, th, t, config) if k else ca.SX(4, 0)
-    f_sx = _objective_terms(problem, weights, config, x, y, th, t)
-    g_sx = ca.vertcat(*(b[1] for b in blocks))
-    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_sx.numel())
-    hess_sx = ca.hessian(lam_f * f_sx + ca.dot(lam_g, g_sx), zs)[0]
-    slices, lbg, ubg, start = {}, [], [], 0
-    for name, expr, lo, hi in blocks:
-        m = int(expr.numel())
-        slices[name] = slice(start, start + m)
-        lbg.append(np.full(m, lo))
-        ubg.append(np.full(m, hi))
-        start += m
-    lbz, ubz = _variable_bounds(problem, config)
-    return AnalyticPart(
-        problem=problem,
-        weights=weights,
-        config=config,
-        nz=nz,
-        functions=ca.Function("analytic", [zs], [f_sx, g_sx, r_sx, pts], ["z"], ["f", "g", "r", "P"]),
-        jac_r=ca.Function("jac_r", [zs], [ca.jacobian(r_sx, zs)]),
-        hess_lag=ca.Function("hess_lag_analytic", [zs, lam_f, lam_g], [hess_sx]),
-        jac_p=ca.Function("jac_p", [zs], [ca.jacobian(ca.vec(pts), zs)]),
-        g_slices=slices,
-        lbg=np.concatenate(lbg),
-        ubg=np.concatenate(ubg),
-        lbz=lbz,
-        ubz=ubz,
-        n_field_points=k,
-    )
+def _field_hessian(field_fn: ca.Function, config: NlpConfig, weights: Weights, k: int, n_q: int,
+                   m: int) -> ca.Function:
+    """(P 4 x k, q, lam_f, lam_col m) -> d2 gamma / dvec(P)2, gamma the field's Lagrangian share.
 
-
-def _field_hessian(field_fn: ca.Function, config: NlpConfig, weights: Weights, k: int) -> ca.Function:
-    """(P 4 x k, lam_f, lam_col k) -> d2 gamma / dvec(P)2, gamma the field's Lagrangian share (4k x 4k).
-
-    penalty: gamma = lam_f c sum softplus_beta(F(P)); constraint: gamma = lam_col' F(P). Built on its
-    own symbols so that the fast export's block-diagonal Hessian callback is all CasADi calls.
+    penalty: gamma = lam_f c sum softplus_beta(F); constraint: gamma = lam_col' F. Built on its own
+    symbols so that a fast export's block-diagonal Hessian callback is all CasADi calls.
     """
-    p = ca.MX.sym("P", 4, k)
-    lam_f, lam_c = ca.MX.sym("lam_f"), ca.MX.sym("lam_c", k if config.collision == "constraint" else 0)
-    logits = field_fn(p).T
+    pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", n_q)
+    lam_f, lam_c = ca.MX.sym("lam_f"), ca.MX.sym("lam_c", m if config.collision == "constraint" else 0)
+    logits = _field_call(field_fn, pts, q)
     if config.collision == "penalty":
-        c, beta = weights.col / k, weights.softplus_beta
-        gamma = lam_f * c * CASADI.sum(CASADI.softplus(logits, beta))
+        gamma = lam_f * (weights.col / m) * CASADI.sum(CASADI.softplus(logits, weights.softplus_beta))
     else:
         gamma = ca.dot(lam_c, logits)
-    return ca.Function("field_hessian", [p, lam_f, lam_c], [ca.hessian(gamma, p)[0]])
+    return ca.Function("field_hessian", [pts, q, lam_f, lam_c], [ca.hessian(gamma, pts)[0]])
 
 
 def build_nlp(
@@ -390,32 +497,42 @@ def build_nlp(
     field_fn: ca.Function | None,
     config: NlpConfig,
     analytic: AnalyticPart | None = None,
+    field_params: np.ndarray | None = None,
 ) -> Nlp:
-    """Build the NLP of ``problem``; ``field_fn`` maps 4 x k poses to 1 x k logits, k = n_field_points.
+    """Build the NLP of ``problem``; ``field_fn`` maps 4 x k poses (k = n_field_points) [and the
+    field's parameters ``field_params``] to logits.
 
-    analytic: a part built before for the same problem, weights and config (``Nlp.with_field`` passes
-    it), so that swapping the field does not regenerate the analytic derivatives.
+    analytic: a part built before for the same structure, weights and config (``Nlp.with_field``
+    passes it), so that swapping the field does not regenerate the analytic derivatives.
     """
     if analytic is None:
         analytic = build_analytic(problem, weights, config)
-    elif (analytic.problem, analytic.weights, analytic.config) != (problem, weights, config):
-        raise ValueError("analytic part was built for another problem, weights or config")
+    elif (analytic.structure, analytic.weights, analytic.config) != (structure(problem), weights, config):
+        raise ValueError("analytic part was built for another structure, weights or config")
     k = analytic.n_field_points
-    _check_field(field_fn, k, config)
-    z = ca.MX.sym("z", analytic.nz)
-    f_ls, g_an, _, p_mx = analytic.functions(z)
+    q_val = np.zeros(0) if field_params is None else np.asarray(field_params, dtype=float).reshape(-1)
+    _check_field(field_fn, k, q_val.size, config)
+    n_a = len(PARAMETERS)
+    z, p_all = ca.MX.sym("z", analytic.nz), ca.MX.sym("p", n_a + q_val.size)
+    pa, q = p_all[:n_a], p_all[n_a:]
+    f_ls, g_an, _, p_mx = analytic.functions(z, pa)
     f_expr, g_parts = f_ls, [g_an]
-    jr = analytic.jac_r(z)
+    jr = analytic.jac_r(z, pa)
     h_gn = ca.mtimes(jr.T, jr)
-    slices, lbg, ubg = dict(analytic.g_slices), [analytic.lbg], [analytic.ubg]
-    n_an = analytic.lbg.size
-    n_col = k if config.collision == "constraint" else 0
-    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_an + n_col)
-    hess = analytic.hess_lag(z, lam_f, lam_g[:n_an])
+    slices = dict(analytic.g_slices)
+    n_an = int(g_an.numel())
+    lbz, ubz, lbg_an, ubg_an = _bounds(problem, analytic)
+    lbg, ubg = [lbg_an], [ubg_an]
+    m = 0
     if k:
-        logits = field_fn(p_mx).T
+        logits = _field_call(field_fn, p_mx, q)
+        m = int(logits.numel())
+    n_col = m if config.collision == "constraint" else 0
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_an + n_col)
+    hess = analytic.hess_lag(z, pa, lam_f, lam_g[:n_an])
+    if k:
         if config.collision == "penalty":
-            c = weights.col / k
+            c = weights.col / m
             beta = weights.softplus_beta
             f_expr = f_expr + c * CASADI.sum(CASADI.softplus(logits, beta))
             sig = 1.0 / (1.0 + ca.exp(-beta * logits))
@@ -423,29 +540,34 @@ def build_nlp(
             h_gn = h_gn + ca.mtimes(jf.T, ca.mtimes(ca.diag(c * beta * sig * (1 - sig)), jf))
         else:
             g_parts.append(logits)
-            start = analytic.lbg.size
-            slices["collision"] = slice(start, start + k)
-            lbg.append(np.full(k, -np.inf))
-            ubg.append(np.full(k, -float(config.collision_margin)))
+            slices["collision"] = slice(n_an, n_an + m)
+            lbg.append(np.full(m, -np.inf))
+            ubg.append(np.full(m, -float(config.collision_margin)))
         # P is piecewise linear in z, so the field's share of the Lagrangian Hessian is
         # J_P' (d2 gamma / dP2) J_P, with the block-diagonal d2/dP2 of the field export.
-        jp = analytic.jac_p(z)
-        h_field = _field_hessian(field_fn, config, weights, k)(p_mx, lam_f, lam_g[n_an:])
+        jp = analytic.jac_p(z, pa)
+        h_field = _field_hessian(field_fn, config, weights, k, q_val.size, m)(p_mx, q, lam_f, lam_g[n_an:])
         hess = hess + ca.mtimes(jp.T, ca.mtimes(h_field, jp))
     return Nlp(
         analytic=analytic,
+        problem=problem,
         z=z,
+        p_sym=p_all,
         f_expr=f_expr,
         g_expr=ca.vertcat(*g_parts),
         h_gn_expr=h_gn,
+        p=_parameters(problem),
         lbg=np.concatenate(lbg),
         ubg=np.concatenate(ubg),
         g_slices=slices,
+        lbz=lbz,
+        ubz=ubz,
+        problem_lbz=lbz,
+        problem_ubz=ubz,
         field_fn=field_fn,
+        field_params=q_val,
         hess_lag_fn=ca.Function(
-            "hess_lag", [z, ca.MX(0, 1), lam_f, lam_g], [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"],
+            "hess_lag", [z, p_all, lam_f, lam_g], [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"],
             ["triu_hess_gamma_x_x"],
         ),
-        lbz=analytic.lbz.copy(),
-        ubz=analytic.ubz.copy(),
     )

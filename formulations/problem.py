@@ -4,20 +4,37 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
-from formulations import terms
+from formulations import objective, terms
 from formulations.ops import NUMPY
+
+
+def _window(name: str, value, floor: float = 0.0) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    lo, hi = (float(v) for v in value)
+    if not (np.isfinite(lo) and floor <= lo <= hi and not np.isnan(hi)):
+        raise ValueError(f"{name} must be (low, high) with {floor} <= low <= high, got {value!r}")
+    return lo, hi
 
 
 @dataclass(frozen=True)
 class Problem:
-    """A trajectory optimisation problem over N timed SE(2) poses.
+    """A trajectory optimisation problem over N timed SE(2) poses of the ego's footprint centre.
 
-    start, goal: (x m, y m, theta rad); the start is at t = 0, the goal's arrival time is free.
-    desired_speed: v_e in m/s. max_curvature: 1/m. bounds: (xmin, ymin, xmax, ymax) in m.
+    start, goal: (x m, y m, theta rad); the start is at t = 0 (the plan's clock), which is ``t0`` s on
+    the clock of the obstacles and the field. desired_speed: v_e in m/s. max_curvature: 1/m.
+    bounds: (xmin, ymin, xmax, ymax) in m.
+    start_speed: the speed at t = 0 (m/s): the first segment starts at it and changes within the
+    acceleration bound (None: free, the paper). goal_box: (half_length m, half_width m, heading
+    tolerance rad) of the region around ``goal`` the final pose may end in, in the goal's heading
+    frame (zeros: exactly the goal pose, the paper). time_window: (lo, hi) s for the arrival time on
+    the plan's clock (None: free). speed_window: (lo, hi) m/s for the last segment's speed.
+    rear_axle: m from the footprint centre back to the point that moves along the heading (the rear
+    axle of the kinematic single-track model; 0: the centre, the paper). max_curvature_rate: bound on
+    the path curvature's rate, 1/(m s) (steering-rate limit / wheelbase; None: none).
     """
 
     start: tuple[float, float, float]
@@ -26,14 +43,40 @@ class Problem:
     max_curvature: float
     bounds: tuple[float, float, float, float]
     n_poses: int = 100
+    start_speed: float | None = None
+    goal_box: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    time_window: tuple[float, float] | None = None
+    speed_window: tuple[float, float] | None = None
+    rear_axle: float = 0.0
+    max_curvature_rate: float | None = None
+    t0: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.n_poses < 3:
-            raise ValueError(f"n_poses must be at least 3, got {self.n_poses}")
+        if isinstance(self.n_poses, bool) or int(self.n_poses) != self.n_poses or self.n_poses < 3:
+            raise ValueError(f"n_poses must be an integer of at least 3, got {self.n_poses}")
         if not (self.desired_speed > 0 and np.isfinite(self.desired_speed)):
             raise ValueError(f"desired_speed must be a positive number of m/s, got {self.desired_speed}")
         if not (self.max_curvature > 0 and np.isfinite(self.max_curvature)):
             raise ValueError(f"max_curvature must be positive (1/m), got {self.max_curvature}")
+        for name in ("start", "goal"):
+            v = tuple(float(a) for a in getattr(self, name))
+            if len(v) != 3 or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} must be three finite numbers (x, y, theta), got {v}")
+            object.__setattr__(self, name, v)
+        if self.start_speed is not None and not (np.isfinite(self.start_speed) and self.start_speed >= 0):
+            raise ValueError(f"start_speed must be a speed >= 0 m/s or None, got {self.start_speed}")
+        box = tuple(float(v) for v in self.goal_box)
+        if len(box) != 3 or not all(np.isfinite(b) and b >= 0 for b in box):
+            raise ValueError(f"goal_box must be three numbers >= 0, got {self.goal_box}")
+        object.__setattr__(self, "goal_box", box)
+        object.__setattr__(self, "time_window", _window("time_window", self.time_window))
+        object.__setattr__(self, "speed_window", _window("speed_window", self.speed_window))
+        if not (np.isfinite(self.rear_axle) and self.rear_axle >= 0):
+            raise ValueError(f"rear_axle must be >= 0 m, got {self.rear_axle}")
+        if self.max_curvature_rate is not None and not (self.max_curvature_rate > 0):
+            raise ValueError(f"max_curvature_rate must be positive or None, got {self.max_curvature_rate}")
+        if not np.isfinite(self.t0):
+            raise ValueError(f"t0 must be finite, got {self.t0}")
 
 
 @dataclass(frozen=True)
@@ -52,17 +95,6 @@ class Weights:
     curvature: float = 1e3
     backward: float = 1e3
     bounds: float = 1e3
-
-
-def replace_checked(config: Any, options: dict[str, Any]) -> Any:
-    """dataclasses.replace that names the unknown keys instead of a bare TypeError."""
-    names = {f.name for f in dataclasses.fields(config)}
-    unknown = sorted(set(options) - names)
-    if unknown:
-        raise ValueError(
-            f"unknown option(s) {unknown} for {type(config).__name__}; known: {sorted(names)}"
-        )
-    return dataclasses.replace(config, **options)
 
 
 @dataclass(frozen=True)
@@ -89,9 +121,14 @@ class Residuals:
 
 
 def residuals(poses: np.ndarray, problem: Problem, angle_in_norm: bool = True) -> Residuals:
-    """Evaluate every constraint of ``problem`` on ``poses`` (N, 4) with the numpy backend."""
+    """Evaluate every constraint of ``problem`` on ``poses`` (N, 4) with the numpy backend.
+
+    The kinematic residuals (non-holonomic, speed, curvature, progress) are those of the reference
+    point ``problem.rear_axle`` behind the footprint centre, as the NLP states them.
+    """
     x, y, th, t = (np.asarray(poses[:, i], dtype=float) for i in range(4))
     ops = NUMPY
+    x, y = terms.reference_point(ops, x, y, th, problem.rear_axle)
     return Residuals(
         nonholonomic=float(np.max(np.abs(terms.nonholonomic_residual(ops, x, y, th)))),
         velocity=float(
@@ -107,16 +144,10 @@ def residuals(poses: np.ndarray, problem: Problem, angle_in_norm: bool = True) -
 def trajectory_cost(poses: np.ndarray, problem: Problem, weights: Weights = Weights()) -> float:
     """The paper's loss at zero multipliers and without the collision term: one number to compare methods.
 
-    w_dist L_dist + w_time L_time + w_vel mean(delta_vel^2) + w_constr c sum(delta_nh^2). The collision
-    term is left out because each method's field differs; collisions are judged by the exact geometry.
+    w_dist L_dist + w_time L_time + w_vel mean(delta_vel^2) + w_constr c sum(delta_nh^2): the terms of
+    ``formulations.objective.COST_TERMS``. The collision term is left out because each method's field
+    differs; collisions are judged by the exact geometry.
     """
-    x, y, th, t = (np.asarray(poses[:, i], dtype=float) for i in range(4))
-    ops = NUMPY
-    vel = terms.velocity_residual(ops, x, y, th, t, problem.desired_speed)
-    nh = terms.nonholonomic_residual(ops, x, y, th)
-    return float(
-        weights.dist * terms.smoothness(ops, x, y, th, weights.angle_weight)
-        + weights.time * terms.time_regularisation(ops, t)
-        + weights.vel * terms.velocity_loss(ops, vel)
-        + weights.constr * weights.constr_quadratic * np.sum(nh**2)
-    )
+    tr = objective.Traj(*(np.asarray(poses[:, i], dtype=float) for i in range(4)))
+    ctx = objective.context(problem, weights)
+    return float(objective.weighted_sum(NUMPY, tr, ctx, weights, objective.COST_TERMS))

@@ -47,6 +47,18 @@ def smoothness(ops: Ops, x: Vec, y: Vec, theta: Vec, angle_weight: float = 5.0) 
     return ops.sum(diff(x) ** 2 + diff(y) ** 2 + dth**2)
 
 
+def reference_point(ops: Ops, x: Vec, y: Vec, theta: Vec, offset: float) -> tuple[Vec, Vec]:
+    """The point ``offset`` m behind the footprint centre along the heading (the rear axle).
+
+    The kinematic single-track model's rear axle, not the footprint centre, moves along the heading,
+    so the non-holonomic and steering terms are evaluated there. ``offset == 0`` returns ``x, y``
+    themselves (the paper's model).
+    """
+    if offset == 0.0:
+        return x, y
+    return x - offset * ops.cos(theta), y - offset * ops.sin(theta)
+
+
 def nonholonomic_residual(ops: Ops, x: Vec, y: Vec, theta: Vec) -> Vec:
     """delta_i = dx_i sin(theta_bar_i) - dy_i cos(theta_bar_i) (m): sideways slip of each segment."""
     tb = mean_heading(ops, theta)
@@ -92,6 +104,26 @@ def longitudinal_acceleration(ops: Ops, x: Vec, y: Vec, t: Vec) -> Vec:
     """(v_{i+1} - v_i) / ((dt_i + dt_{i+1}) / 2) (m/s^2) between consecutive segments, shape (N - 2,)."""
     dt = diff(t)
     return diff(segment_speed(ops, x, y, t)) / ((dt[1:] + dt[:-1]) / 2)
+
+
+def segment_curvature(ops: Ops, x: Vec, y: Vec, theta: Vec, eps: float = 1e-3) -> Vec:
+    """Curvature of each segment's circular arc, 2 sin(dtheta / 2) / chord (1/m), shape (N - 1,).
+
+    ``eps`` (m) regularises the chord so the expression stays smooth for a car standing still
+    (dtheta is then 0 by the curvature constraint).
+    """
+    chord = ops.sqrt(diff(x) ** 2 + diff(y) ** 2 + eps**2)
+    return 2.0 * ops.sin(heading_steps(ops, theta) / 2) / chord
+
+
+def curvature_rate(ops: Ops, x: Vec, y: Vec, theta: Vec, t: Vec) -> Vec:
+    """(kappa_{i+1} - kappa_i) / ((dt_i + dt_{i+1}) / 2) (1/(m s)) between consecutive segments, (N - 2,).
+
+    With curvature = tan(steering) / wheelbase, |d curvature/dt| <= steering rate / wheelbase bounds
+    the steering rate (conservatively: the cos^2 of the steering angle only helps).
+    """
+    dt = diff(t)
+    return diff(segment_curvature(ops, x, y, theta)) / ((dt[1:] + dt[:-1]) / 2)
 
 
 def curvature_margin(ops: Ops, x: Vec, y: Vec, theta: Vec, max_curvature: float) -> Vec:

@@ -271,16 +271,20 @@ def test_failure_is_reported_with_the_last_iterate(corridor: Scenario) -> None:
 def test_methods_are_registered_with_their_configs() -> None:
     assert METHODS["adam"].config_cls is AdamPlannerConfig and METHODS["nfomp"].config_cls is NfompConfig
     assert METHODS["replan"].config_cls is ReplanConfig
-    assert make_config("nfomp", {}).dynamic is False and make_config("adam", {}).dynamic is True
-    assert make_config("adam", {"iterations": 5}).solver().iterations == 5
+    assert make_config("nfomp", {}).solver.dynamic is False and make_config("adam", {}).solver.dynamic is True
+    assert make_config("adam", {"iterations": 5}).solver.iterations == 5
+    assert make_config("replan", {"replan.interval_s": 1.0}).replan.interval_s == 1.0
+    # the paper's field: ReLU, plain MLP (the NLP planners preset tanh and Fourier features)
+    paper = make_config("adam", {}).field
+    assert paper.activation == "relu" and paper.fourier_features == 0
     with pytest.raises(ValueError, match="unknown option"):
         make_config("adam", {"iteration": 5})
     with pytest.raises(ValueError, match="nfomp"):
-        run_adam(None, None, 0, AdamPlannerConfig(dynamic=False))
+        run_adam(None, None, 0, AdamPlannerConfig(solver=AdamConfig(dynamic=False)))
     with pytest.raises(ValueError, match="adam"):
-        run_nfomp(None, None, 0, NfompConfig(dynamic=True))
+        run_nfomp(None, None, 0, NfompConfig(solver=AdamConfig(dynamic=True)))
     with pytest.raises(ValueError, match="interval_s"):
-        ReplanConfig(interval_s=0.0)
+        make_config("replan", {"replan.interval_s": 0.0})
 
 
 def test_frozen_snapshot_holds_every_obstacle_at_its_current_pose() -> None:

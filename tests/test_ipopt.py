@@ -5,37 +5,15 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import ROAD, ROAD_POSES, moving_disc, straight_start
 
 from formulations.ipopt import IpoptConfig, solve
 from formulations.nlp import NlpConfig, build_nlp, n_field_points
-from formulations.problem import Problem, Weights, residuals
+from formulations.problem import Weights, residuals
 from formulations.status import Status
 
-N = 30
-SPEED = 40 / 3.6
-ROAD = Problem(
-    start=(0.0, 0.0, 0.0),
-    goal=(60.0, 3.0, 0.0),
-    desired_speed=SPEED,
-    max_curvature=0.2,
-    bounds=(-5.0, -8.0, 65.0, 8.0),
-    n_poses=N,
-)
-
-
-def moving_disc(k: int, x0: float = 30.0, y0: float = -6.0, vy: float = 2.0, radius: float = 3.5):
-    """Smooth logit of a disc crossing the road (+y at vy m/s); positive inside the disc."""
-    p = ca.SX.sym("P", 4, k)
-    d2 = (p[0, :] - x0) ** 2 + (p[1, :] - y0 - vy * p[3, :]) ** 2
-    return ca.Function("disc", [p], [4.0 * (1.0 - d2 / radius**2)])
-
-
-def straight_start(problem: Problem) -> np.ndarray:
-    s = np.linspace(0.0, 1.0, problem.n_poses)
-    (x0, y0, _), (x1, y1, th1) = problem.start, problem.goal
-    x, y = x0 + s * (x1 - x0), y0 + s * (y1 - y0)
-    t = s * np.hypot(x1 - x0, y1 - y0) / problem.desired_speed
-    return np.c_[x, y, np.full(problem.n_poses, th1), t]
+N = ROAD_POSES
+CONSTRAINT = NlpConfig(collision="constraint")  # these tests read the field's rows of g
 
 
 def field_max(nlp, z) -> float:
@@ -45,7 +23,7 @@ def field_max(nlp, z) -> float:
 
 @pytest.mark.parametrize("velocity", ["max_speed", "equality"])
 def test_converges_feasible(velocity):
-    config = NlpConfig(velocity=velocity)
+    config = NlpConfig(velocity=velocity, collision="constraint")
     nlp = build_nlp(ROAD, Weights(), moving_disc(n_field_points(ROAD, config)), config)
     z0 = nlp.pack(straight_start(ROAD))
     assert field_max(nlp, z0) > 0  # the straight start drives through the obstacle
@@ -56,14 +34,14 @@ def test_converges_feasible(velocity):
     assert (r.velocity if velocity == "equality" else r.speed_excess) < 1e-6
     assert r.curvature < 1e-6 and r.backward < 1e-6 and r.min_dt > 0
     assert field_max(nlp, res.warm["x"]) <= -1.0 + 1e-6
-    np.testing.assert_allclose(res.poses[[0, -1], :3], np.array([ROAD.start, ROAD.goal]))
+    np.testing.assert_allclose(res.poses[[0, -1], :3], np.array([ROAD.start, ROAD.goal]), atol=1e-8)
     assert res.iterations == len(res.trace) - 1
     assert res.trace[-1]["violation"] < 1e-6 and res.trace[-1]["wall_s"] <= res.seconds
 
 
 def test_wall_is_infeasible_and_returns_the_best_iterate():
     """A field that blocks the whole road at x in [25, 35] for all times: no feasible trajectory."""
-    config = NlpConfig()
+    config = CONSTRAINT
     k = n_field_points(ROAD, config)
     p = ca.SX.sym("P", 4, k)
     wall = ca.Function("wall", [p], [3.0 - ((p[0, :] - 30.0) / 5.0) ** 2])

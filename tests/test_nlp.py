@@ -62,7 +62,7 @@ def test_pack_unpack_round_trip():
     nlp = build(NlpConfig())
     p = wiggly_poses()
     z = nlp.pack(p)
-    assert z.shape == (nlp.nz,) == (4 * (N - 2) + 1,)
+    assert z.shape == (nlp.nz,) == (4 * (N - 1),)
     np.testing.assert_array_equal(nlp.unpack(z), p)
     np.testing.assert_array_equal(nlp.pack(nlp.unpack(z)), z)
     with pytest.raises(ValueError, match="shape"):
@@ -84,6 +84,7 @@ def test_objective_and_constraints_equal_the_numpy_terms(velocity):
     assert float(nlp.f(z)) == pytest.approx(f, rel=1e-12)
     assert 0.5 * float(ca.sumsqr(nlp.residual(z))) == pytest.approx(f, rel=1e-12)
     g = np.asarray(nlp.g(z)).ravel()
+    step = terms.step_length(NUMPY, x, y)
     expected = {
         "nonholonomic": terms.nonholonomic_residual(NUMPY, x, y, th),
         "velocity": delta if velocity == "equality" else terms.speed_margin(NUMPY, x, y, t, SPEED),
@@ -91,7 +92,11 @@ def test_objective_and_constraints_equal_the_numpy_terms(velocity):
         "forward": terms.forward_progress(NUMPY, x, y, th),
         "dt": np.diff(t),
         "acceleration": terms.longitudinal_acceleration(NUMPY, x, y, t),
-        "collision": disc_numpy(np.vstack([p[1:-1]] + [numpy_segment_points(p, u) for u in (0.3, 0.7)])),
+        # the free start speed and the point goal: the rows exist, their bounds decide
+        "start_speed": np.r_[step[0] + 0.5 * 3.0 * t[1] ** 2, 0.5 * 3.0 * t[1] ** 2 - step[0]],
+        "goal": np.r_[0.0, 0.0, 0.0],
+        "goal_speed": np.r_[step[-1], -step[-1]],
+        "collision": disc_numpy(np.vstack([p[1:]] + [numpy_segment_points(p, u) for u in (0.3, 0.7)])),
     }
     assert set(nlp.g_slices) == set(expected)
     for name, value in expected.items():
@@ -123,7 +128,7 @@ def test_penalty_mode_adds_the_collision_term():
     p = wiggly_poses(2)
     z = nlp.pack(p)
     smooth = float(build_nlp(PROBLEM, W, None, NlpConfig(collision="none")).f(z))
-    logits = disc_numpy(np.vstack([p[1:-1], numpy_segment_points(p, 0.5)]))
+    logits = disc_numpy(np.vstack([p[1:], numpy_segment_points(p, 0.5)]))
     col = W.col * terms.collision_penalty(NUMPY, logits, W.softplus_beta)
     assert float(nlp.f(z)) == pytest.approx(smooth + col, rel=1e-10)
     assert "collision" not in nlp.g_slices
@@ -138,7 +143,7 @@ def test_sparsity_is_local():
     assert jac.size() == (nlp.ng, nlp.nz)
     assert max(len(jac.get_col()[jac.colind()[c] : jac.colind()[c + 1]]) for c in range(nlp.nz)) < 20
     rows, cols = np.array(jac.get_triplet())
-    pose = np.minimum(cols // 4, N - 3)
+    pose = cols // 4
     acc = nlp.g_slices["acceleration"]
     for r in np.unique(rows):
         span = pose[rows == r]
@@ -146,7 +151,7 @@ def test_sparsity_is_local():
     h = np.asarray(ca.DM(nlp.hess_gn(z)).full())
     np.testing.assert_allclose(h, h.T, atol=1e-9)
     assert np.linalg.eigvalsh(h).min() > -1e-8 * np.abs(h).max()
-    hr, hc = np.nonzero(h[:-1, :-1])
+    hr, hc = np.nonzero(h)
     assert np.abs(hr // 4 - hc // 4).max() <= 2
 
 
@@ -154,8 +159,10 @@ def test_gauss_newton_is_exact_for_linear_residuals():
     """With the velocity as a constraint and no collision term, r(z) is linear except the heading wrap."""
     nlp = build_nlp(PROBLEM, W, None, NlpConfig(velocity="equality", collision="none"))
     z = nlp.pack(wiggly_poses(4))
-    exact = ca.Function("h", [nlp.z], [ca.hessian(nlp.f_expr, nlp.z)[0]])
-    np.testing.assert_allclose(ca.DM(nlp.hess_gn(z)).full(), ca.DM(exact(z)).full(), rtol=1e-9, atol=1e-6)
+    exact = ca.Function("h", [nlp.z, nlp.p_sym], [ca.hessian(nlp.f_expr, nlp.z)[0]])
+    np.testing.assert_allclose(
+        ca.DM(nlp.hess_gn(z)).full(), ca.DM(exact(z, nlp.p_value)).full(), rtol=1e-9, atol=1e-6
+    )
 
 
 def test_penalty_gn_hessian_is_psd():
@@ -184,13 +191,13 @@ def test_hand_built_lagrangian_hessian_matches_casadi_ad(collision, velocity):
     nlp = build(NlpConfig(collision=collision, velocity=velocity, segment_u=(0.3, 0.7)))
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp.ng)
     lag = lam_f * nlp.f_expr + ca.dot(lam_g, nlp.g_expr)
-    reference = ca.Function("ref", [nlp.z, lam_f, lam_g], [ca.triu(ca.hessian(lag, nlp.z)[0])])
+    reference = ca.Function("ref", [nlp.z, nlp.p_sym, lam_f, lam_g], [ca.triu(ca.hessian(lag, nlp.z)[0])])
     rng = np.random.default_rng(3)
     for seed in range(3):
         z = nlp.pack(wiggly_poses(seed))
         lf, lg = rng.uniform(0.5, 2.0), rng.normal(size=nlp.ng)
-        ours = np.asarray(ca.densify(nlp.hess_lag_fn(z, ca.DM(0, 1), lf, lg)))
-        ref = np.asarray(ca.densify(reference(z, lf, lg)))
+        ours = np.asarray(ca.densify(nlp.hess_lag_fn(z, nlp.p_value, lf, lg)))
+        ref = np.asarray(ca.densify(reference(z, nlp.p_value, lf, lg)))
         assert np.max(np.abs(ours - ref)) <= 1e-8 * max(1.0, np.max(np.abs(ref)))
 
 

@@ -36,7 +36,7 @@ def test_warm_resolve_after_a_small_obstacle_change(crossing_plan):
     moved = scenario.with_moving_obstacles([later])
     out = resolve_warm(crossing_plan, moved)  # a short refine on the new labels, then a warm solve
     assert out.status.converged and out.collision_free, out.result.message
-    assert set(out.timings) == {"field_training", "build", "solve", "verification", "total"}
+    assert set(out.timings) == {"field_training", "build", "solve", "check", "verification", "total"}
     # the previous plan's field is left as it was
     assert out.state.model is not crossing_plan.extra["warm_state"].model
 
@@ -46,3 +46,60 @@ def test_unknown_method_or_option_raises():
         plan_module.plan("crossing", method="no_such_method")
     with pytest.raises(ValueError, match="unknown option"):
         plan_module.plan("crossing", method="ipopt", no_such_option=1)
+
+
+def test_status_is_the_plan_s_verdict(crossing_plan):
+    r = crossing_plan
+    assert r.status == "solved" and r.success and r.solver_status in ("solved", "acceptable")
+    assert r.goal_misses == []
+    # the verdict vocabulary: a colliding plan is never "solved", whatever the solver said
+    from formulations.status import Status
+
+    assert plan_module.plan_status(Status.SOLVED, collision_free=False, at_goal=True) == "collides"
+    assert plan_module.plan_status(Status.SOLVED, collision_free=True, at_goal=False) == "goal_missed"
+    assert plan_module.plan_status(Status.MAX_ITERATIONS, True, True) == "max_iterations"
+    assert plan_module.plan_status(Status.NUMERICAL_ERROR, True, True) == "failed"
+
+
+def test_a_result_pickles_without_its_warm_state(crossing_plan):
+    import pickle
+
+    again = pickle.loads(pickle.dumps(crossing_plan))
+    assert "warm_state" in crossing_plan.extra and "warm_state" not in again.extra
+    assert (again.trajectory.poses == crossing_plan.trajectory.poses).all() and again.status == "solved"
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        ({"scenario": None}, TypeError, "scenario must be a Scenario"),
+        ({"scenario": 123}, TypeError, "scenario must be a Scenario"),
+        ({"seed": "3"}, TypeError, "seed must be an integer"),
+        ({"seed": True}, TypeError, "seed must be an integer"),
+        ({"seed": -1}, ValueError, "seed must be in"),
+        ({"n_poses": 5000}, ValueError, "n_poses must be in"),
+        ({"n_poses": 2}, ValueError, "n_poses must be in"),
+        ({"method": 7}, TypeError, "method must be a string"),
+        ({"max_iter": "notanumber"}, TypeError, "solver.max_iter must be an integer"),
+        ({"max_iter": 1.5}, TypeError, "solver.max_iter must be an integer"),
+        ({"tol": float("nan")}, ValueError, "solver.tol must be a number, got NaN"),
+        ({"weights": 1}, TypeError, "weights must be a Weights"),
+        ({"activation": "banana"}, ValueError, "field.activation"),
+        ({"velocity": "fast"}, ValueError, "nlp.velocity"),
+    ],
+)
+def test_bad_arguments_fail_before_any_work(kwargs, error, match):
+    args = {"scenario": "crossing", "method": "ipopt", **kwargs}
+    with pytest.raises(error, match=match):
+        plan_module.plan(**args)
+
+
+def test_options_take_dotted_paths_and_unique_names():
+    c = plan_module.make_config("ipopt", {"solver.max_iter": 50, "n_rounds": 2, "weights": {"time": 3.0}})
+    assert (c.solver.max_iter, c.loop.n_rounds, c.weights.time, c.weights.vel) == (50, 2, 3.0, 100.0)
+    parsed = plan_module.make_config("ipopt", {"loop.safety_margin": "0.5"}, parse_strings=True)
+    assert parsed.loop.safety_margin == 0.5
+    # adam's tree has betas in the field trainer and in the optimiser: a bare name must not guess
+    with pytest.raises(ValueError, match="ambiguous.*train.betas.*solver.betas"):
+        plan_module.make_config("adam", {"betas": [0.9, 0.9]})
+    assert plan_module.make_config("adam", {"solver.betas": [0.8, 0.9]}).solver.betas == (0.8, 0.9)

@@ -1,11 +1,10 @@
 """Problem, Weights, residuals and the status vocabulary (formulations.problem / formulations.status)."""
 
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from formulations.problem import Problem, Weights, replace_checked, residuals, trajectory_cost
+from formulations.problem import Problem, residuals, trajectory_cost
 from formulations.status import Status, from_ipopt
 
 
@@ -59,17 +58,6 @@ def test_problem_validation():
         _problem(n=2)
     with pytest.raises(ValueError, match="desired_speed"):
         _problem(v=0.0)
-
-
-def test_replace_checked_names_unknown_keys():
-    @dataclass(frozen=True)
-    class Cfg:
-        a: int = 1
-
-    assert replace_checked(Cfg(), {"a": 3}).a == 3
-    with pytest.raises(ValueError, match=r"unknown option\(s\) \['b'\]"):
-        replace_checked(Cfg(), {"b": 2})
-    assert Weights().col == 5e4
 
 
 def test_status_mapping():

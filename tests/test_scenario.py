@@ -29,9 +29,16 @@ def _small() -> dict:
         "start": {"x": 5.0, "y": 20.0, "theta": 0.0},
         "goal": {"x": 45.0, "y": 20.0, "theta": 0.1},
         "moving_obstacles": [
-            {"length": 4.0, "width": 2.0,
-             "trajectory": {"t": [0.0, 2.0, 4.0], "x": [40.0, 40.0, 40.0], "y": [5.0, 15.0, 25.0],
-                            "theta": [3.0, -3.0, 1.5]}}
+            {
+                "length": 4.0,
+                "width": 2.0,
+                "trajectory": {
+                    "t": [0.0, 2.0, 4.0],
+                    "x": [40.0, 40.0, 40.0],
+                    "y": [5.0, 15.0, 25.0],
+                    "theta": [3.0, -3.0, 1.5],
+                },
+            }
         ],
     }
 
@@ -73,16 +80,24 @@ def _broken(edit):
         (lambda d: d["start"].update(x=25.0, y=5.0), "start pose .* static"),
         (lambda d: d["goal"].update(x=49.0), "goal pose .* bounds"),
         (lambda d: d["start"].update(x=-10.0), "start pose .* bounds"),
-        (lambda d: d["moving_obstacles"][0]["trajectory"].update(x=[5.0, 5.0, 5.0], y=[20.0] * 3),
-         "start pose .* moving:0"),
+        (
+            lambda d: d["moving_obstacles"][0]["trajectory"].update(x=[5.0, 5.0, 5.0], y=[20.0] * 3),
+            "start pose .* moving:0",
+        ),
         (lambda d: d.update(bounds=[0, 0, -1, 30]), "xmax > xmin"),
         (lambda d: d.update(bounds=[0, 0, 1e6, 30]), "at most"),
         (lambda d: d.pop("goal"), "missing keys"),
         # strict JSON types: a bool or a numeric string is not a number
         (lambda d: d["ego"].update(width=True), "ego.width must be a number, got bool"),
         (lambda d: d["start"].update(x="20"), "x must be a number, got str"),
-        (lambda d: d["static_obstacles"][0].__setitem__(0, [20.0, True]), "static_obstacles.0. must be numbers"),
-        (lambda d: d["moving_obstacles"][0]["trajectory"].update(t=["0", "2", "4"]), "trajectory.t must be numbers"),
+        (
+            lambda d: d["static_obstacles"][0].__setitem__(0, [20.0, True]),
+            "static_obstacles.0. must be numbers",
+        ),
+        (
+            lambda d: d["moving_obstacles"][0]["trajectory"].update(t=["0", "2", "4"]),
+            "trajectory.t must be numbers",
+        ),
         (lambda d: d["start"].update(v=-1.0), "v must be a speed"),
         (lambda d: d["goal"].update(v=3.0), "goal.v is not used"),
         (lambda d: d.update(goal_region={"time": [5.0, 1.0]}), "goal_region.time"),
@@ -115,8 +130,13 @@ def test_goal_only_checked_against_static_map():
 def test_optional_fields_round_trip_and_defaults():
     d = _small()
     d["start"]["v"] = 3.5
-    d["goal_region"] = {"half_length": 2.0, "half_width": 1.0, "heading_tolerance": 0.2, "time": [4.0, 6.0],
-                        "speed": [0.0, 5.0]}
+    d["goal_region"] = {
+        "half_length": 2.0,
+        "half_width": 1.0,
+        "heading_tolerance": 0.2,
+        "time": [4.0, 6.0],
+        "speed": [0.0, 5.0],
+    }
     d["time_step"] = 0.1
     d["source"] = "scenario.xml#1"
     d["ego"].update(rear_axle=1.3, max_steering_rate=0.4, vehicle_type=2)
@@ -140,8 +160,14 @@ def test_obstacle_existence_interval_is_respected_by_the_geometry():
     sc = Scenario.from_dict(_small()).with_moving_obstacles((ob,))
     poses = np.array([[30.0, 20.0, 0.0, t] for t in (0.5, 1.0, 1.5, 2.0, 2.5)])
     assert collision_mask(sc, poses).tolist() == [False, True, True, True, False]
-    assert check_scenario(sc.with_moving_obstacles((MovingObstacle(
-        4.0, 2.0, [0.0], [5.0], [20.0], [0.0], existence=(0.5, 9.0)),))).name == "small"
+    assert (
+        check_scenario(
+            sc.with_moving_obstacles(
+                (MovingObstacle(4.0, 2.0, [0.0], [5.0], [20.0], [0.0], existence=(0.5, 9.0)),)
+            )
+        ).name
+        == "small"
+    )
     with pytest.raises(ValueError, match="moving:0"):
         check_scenario(sc.with_moving_obstacles((MovingObstacle(4.0, 2.0, [0.0], [5.0], [20.0], [0.0]),)))
 

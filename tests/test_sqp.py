@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
 import scipy.sparse
+from conftest import ROAD, moving_disc, straight_start
 
 from formulations import ipopt, sqp_osqp
 from formulations.nlp import NlpConfig, build_nlp, n_field_points
-from formulations.problem import Problem, Weights, replace_checked, residuals
+from formulations.problem import Weights, residuals
 from formulations.sqp_osqp import SqpConfig, least_squares_nlp, solve
 from formulations.status import Status
 
@@ -18,9 +21,18 @@ TIGHT = SqpConfig(tol_stationarity=1e-10, tol_primal=1e-10, tol_complementarity=
 
 def ipopt_reference(nlp, z_sym, residual, g, z0):
     """IPOPT (casadi.nlpsol, tight tolerances, no bound relaxation) on the same problem."""
-    solver = ca.nlpsol("ref", "ipopt", {"x": z_sym, "f": 0.5 * ca.dot(residual, residual), "g": g},
-                       {"print_time": 0, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-12,
-                        "ipopt.bound_relax_factor": 0.0})
+    solver = ca.nlpsol(
+        "ref",
+        "ipopt",
+        {"x": z_sym, "f": 0.5 * ca.dot(residual, residual), "g": g},
+        {
+            "print_time": 0,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": 1e-12,
+            "ipopt.bound_relax_factor": 0.0,
+        },
+    )
     sol = solver(x0=z0, lbx=nlp.lbz, ubx=nlp.ubz, lbg=nlp.lbg, ubg=nlp.ubg)
     assert solver.stats()["return_status"] == "Solve_Succeeded"
     return np.asarray(sol["x"]).ravel()
@@ -59,7 +71,7 @@ def chain_problem(n: int = 30):
 def test_chain_matches_ipopt(hessian):
     nlp, p, r, g, z0 = chain_problem()
     ref = ipopt_reference(nlp, p, r, g, z0)
-    res = solve(nlp, z0, replace_checked(TIGHT, {"hessian": hessian}))
+    res = solve(nlp, z0, dataclasses.replace(TIGHT, hessian=hessian))
     assert res.status is Status.SOLVED, res.message
     np.testing.assert_allclose(res.warm["x"], ref, atol=1e-6)
     assert res.extra["violation"] < 1e-9
@@ -93,16 +105,27 @@ def test_warm_start_from_the_solution_converges_at_once():
 def test_infeasible_nlp_is_not_reported_converged_and_returns_the_best_iterate():
     """Inside the unit disc and on the far side of x + y = 3 at once: no feasible point."""
     z = ca.SX.sym("z", 2)
-    nlp = least_squares_nlp(z, z - np.array([0.2, -0.1]), ca.vertcat(ca.dot(z, z), z[0] + z[1]),
-                            -np.inf, np.inf, [-np.inf, 3.0], [1.0, np.inf])
+    nlp = least_squares_nlp(
+        z,
+        z - np.array([0.2, -0.1]),
+        ca.vertcat(ca.dot(z, z), z[0] + z[1]),
+        -np.inf,
+        np.inf,
+        [-np.inf, 3.0],
+        [1.0, np.inf],
+    )
     res = solve(nlp, np.array([0.5, 0.5]), SqpConfig(max_iter=50))
     assert not res.status.converged
     assert res.status in (Status.INFEASIBLE, Status.NUMERICAL_ERROR, Status.MAX_ITERATIONS)
     assert np.all(np.isfinite(res.poses))
     # The least violation is at (1, 1)/sqrt(2): 3 - sqrt(2) on the line plus 0 on the disc, split somehow.
     assert res.extra["violation"] > 0.5
-    merit = lambda zz: float(nlp.f(zz)) + res.warm["penalty"] * float(  # noqa: E731
-        np.sum(np.maximum(0, np.r_[zz @ zz - 1.0, 3.0 - zz.sum()])))
+
+    def merit(zz):
+        return float(nlp.f(zz)) + res.warm["penalty"] * float(
+            np.sum(np.maximum(0, np.r_[zz @ zz - 1.0, 3.0 - zz.sum()]))
+        )
+
     assert merit(res.warm["x"]) <= merit(np.array([0.5, 0.5])) + 1e-12
 
 
@@ -117,30 +140,15 @@ def test_max_iterations_status():
 
 N = 20
 SPEED = 40 / 3.6
-ROAD = Problem(start=(0.0, 0.0, 0.0), goal=(60.0, 3.0, 0.0), desired_speed=SPEED, max_curvature=0.2,
-               bounds=(-5.0, -8.0, 65.0, 8.0), n_poses=N)
-
-
-def moving_disc(k: int, vy: float = 2.0, x0: float = 30.0, y0: float = -6.0, radius: float = 3.5):
-    """Logit of a disc crossing the road at vy m/s (positive inside), as a 4 x k -> 1 x k Function."""
-    p = ca.SX.sym("P", 4, k)
-    d2 = (p[0, :] - x0) ** 2 + (p[1, :] - y0 - vy * p[3, :]) ** 2
-    return ca.Function("disc", [p], [4.0 * (1.0 - d2 / radius**2)])
-
-
-def straight_start(problem: Problem) -> np.ndarray:
-    s = np.linspace(0.0, 1.0, problem.n_poses)
-    (x0, y0, _), (x1, y1, th1) = problem.start, problem.goal
-    t = s * np.hypot(x1 - x0, y1 - y0) / problem.desired_speed
-    return np.c_[x0 + s * (x1 - x0), y0 + s * (y1 - y0), np.full(problem.n_poses, th1), t]
 
 
 def road_nlp(config: NlpConfig, vy: float = 2.0):
     return build_nlp(ROAD, Weights(), moving_disc(n_field_points(ROAD, config), vy=vy), config)
 
 
-@pytest.mark.parametrize("velocity,collision", [("max_speed", "constraint"), ("equality", "constraint"),
-                                                ("max_speed", "penalty")])
+@pytest.mark.parametrize(
+    "velocity,collision", [("max_speed", "constraint"), ("equality", "constraint"), ("max_speed", "penalty")]
+)
 def test_real_nlp_converges_feasible_like_ipopt(velocity, collision):
     config = NlpConfig(velocity=velocity, collision=collision)
     nlp = road_nlp(config)
@@ -153,7 +161,7 @@ def test_real_nlp_converges_feasible_like_ipopt(velocity, collision):
     assert nlp.violation(res.warm["x"]) < 1e-6
     if collision == "constraint":
         assert float(np.max(np.asarray(nlp.g(res.warm["x"])).ravel()[nlp.g_slices["collision"]])) <= -1 + 1e-6
-    np.testing.assert_allclose(res.poses[[0, -1], :3], np.array([ROAD.start, ROAD.goal]))
+    np.testing.assert_allclose(res.poses[[0, -1], :3], np.array([ROAD.start, ROAD.goal]), atol=1e-8)
     ref = ipopt.solve(nlp, z0, ipopt.IpoptConfig())
     assert ref.status.converged
     assert res.objective == pytest.approx(ref.objective, rel=1e-6)
@@ -208,11 +216,15 @@ def test_bad_input_raises():
 
 
 def test_method_is_registered_with_its_solver_options():
-    from dnfomp_nlp.planners_sqp import SqpPlanConfig, sqp_config
+    from dnfomp_nlp.planners_sqp import SqpPlanConfig
+    from dnfomp_nlp.planning import make_config
     from dnfomp_nlp.registry import METHODS
 
     assert METHODS["sqp_osqp"].config_cls is SqpPlanConfig
-    cfg = sqp_config(SqpPlanConfig(max_iter=7, hessian="exact_regularised", osqp_eps_abs=1e-4))
-    assert (cfg.max_iter, cfg.hessian, cfg.osqp_eps_abs) == (7, "exact_regularised", 1e-4)
-    with pytest.raises(ValueError, match="unknown option"):
-        replace_checked(SqpPlanConfig(), {"max_iters": 3})
+    options = {"max_iter": 7, "hessian": "exact_regularised", "osqp_eps_abs": 1e-4}
+    cfg = make_config("sqp_osqp", options).solver
+    assert isinstance(cfg, SqpConfig) and (cfg.max_iter, cfg.hessian, cfg.osqp_eps_abs) == tuple(
+        options.values()
+    )
+    with pytest.raises(ValueError, match="unknown option 'solver.max_iters'.*did you mean.*solver.max_iter"):
+        make_config("sqp_osqp", {"solver.max_iters": 3})
