@@ -87,7 +87,10 @@ def softplus_activation(beta: float, name: str | None = None) -> Activation:
         raise ValueError(f"softplus beta must be finite and > 0, got {beta!r}")
     return Activation(
         name if name is not None else f"softplus(beta={beta:g})",
-        lambda a: torch.nn.functional.softplus(a, beta=beta),
+        # threshold 80 (in beta * a) instead of torch's 20: above it torch returns a itself, whose
+        # derivatives (1, 0) differ from the exact ones by exp(-20) ~ 2e-9, which a trained network
+        # with large weights amplified to 3e-4 in its Hessian; exp(-80) is below float64's resolution
+        lambda a: torch.nn.functional.softplus(a, beta=beta, threshold=80.0),
         _softplus_derivs_beta(beta),
         _softplus_casadi_beta(beta),
         zero_curvature=False,

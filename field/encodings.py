@@ -148,7 +148,8 @@ class _FrozenOps(FrozenEncoding):
         if not with_jac:
             return self.formula(NumpyOps(), x, self.params), None, None
         jet = self.formula(JetOps(), jet_inputs(x), self.params)
-        return jet.v, np.ascontiguousarray(np.swapaxes(jet.g, 1, 2)), jet.h
+        g, h = jet.full(self.n_in)
+        return jet.v, np.ascontiguousarray(np.swapaxes(g, 1, 2)), h
 
     def curvature(self, dz, pieces):
         return np.einsum("kn,knab->kab", dz, pieces)
@@ -188,8 +189,9 @@ class PairEncoding(_OpsEncoding):
       smoothed (the sign of the quadrant; at ``dx = 0`` or ``dy = 0`` the true overlap is even in
       dtheta, which is what ``sigma = 0`` gives);
     - the four sizes normalised to [-1, 1] by their ranges;
-    - optionally (``gaps``) smooth approximations of the four separating-axis gaps
-      (``|dx| - Lo/2 - support of the ego along the obstacle's x axis``, etc.), in units of scale.
+    - optionally (``gaps``) smooth approximations g of the four separating-axis gaps
+      (``|dx| - Lo/2 - support of the ego along the obstacle's x axis``, etc.) as
+      ``tanh(g / gap_scale)``.
 
     Args:
         obstacle_length, obstacle_width, ego_length, ego_width: ranges (min, max), m, the field is
@@ -199,6 +201,11 @@ class PairEncoding(_OpsEncoding):
         scale: length unit of the metric features, m.
         harmonics: H.
         gaps: add the separating-axis gap features.
+        gap_scale: m, see above.
+        support_smoothing: delta of the gap features' smoothed ``|cos|, |sin|`` (dimensionless):
+            the smoothed support overestimates the exact one by at most ``delta * length / 2`` (at
+            perpendicular or parallel headings), its curvature in dtheta there is about
+            ``length / (2 delta)``.
     """
 
     kind = "pair"
@@ -215,6 +222,8 @@ class PairEncoding(_OpsEncoding):
         scale: float = 10.0,
         harmonics: int = 3,
         gaps: bool = True,
+        support_smoothing: float = 0.05,
+        gap_scale: float = 0.5,
     ):
         super().__init__()
         self.ranges = {
@@ -223,13 +232,20 @@ class PairEncoding(_OpsEncoding):
             "ego_length": _interval("ego_length", *ego_length),
             "ego_width": _interval("ego_width", *ego_width),
         }
-        for name, v in (("eps", eps), ("saturation", saturation), ("scale", scale)):
+        for name, v in (
+            ("eps", eps),
+            ("saturation", saturation),
+            ("scale", scale),
+            ("support_smoothing", support_smoothing),
+            ("gap_scale", gap_scale),
+        ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"PairEncoding {name} must be > 0, got {v}")
         if int(harmonics) < 1:
             raise ValueError(f"harmonics must be >= 1, got {harmonics}")
         self.eps, self.saturation, self.scale = float(eps), float(saturation), float(scale)
         self.harmonics, self.gaps = int(harmonics), bool(gaps)
+        self.support_smoothing, self.gap_scale = float(support_smoothing), float(gap_scale)
 
     @property
     def n_features(self) -> int:
@@ -244,6 +260,8 @@ class PairEncoding(_OpsEncoding):
             "scale": self.scale,
             "harmonics": self.harmonics,
             "gaps": self.gaps,
+            "support_smoothing": self.support_smoothing,
+            "gap_scale": self.gap_scale,
         }
 
     def input_box(self):
@@ -273,8 +291,9 @@ class PairEncoding(_OpsEncoding):
         if self.gaps:
             lo_, wo, le, we = sizes
             # support of one rectangle's half-extents (a, b) along the other's axis, a |c| + b |s|,
-            # with |q| smoothed as sqrt(q^2 + delta^2) (delta = 0.1): the exact one has kinks
-            ac, as_ = ops.sqrt(c * c + 0.01), ops.sqrt(s * s + 0.01)
+            # with |q| smoothed as sqrt(q^2 + delta^2): the exact one has kinks
+            d2 = self.support_smoothing**2
+            ac, as_ = ops.sqrt(c * c + d2), ops.sqrt(s * s + d2)
             sup_e_x = (le * ac + we * as_) * 0.5
             sup_e_y = (le * as_ + we * ac) * 0.5
             sup_o_x = (lo_ * ac + wo * as_) * 0.5
@@ -285,7 +304,9 @@ class PairEncoding(_OpsEncoding):
                 absex - le * 0.5 - sup_o_x,
                 absey - we * 0.5 - sup_o_y,
             ]
-            parts += [ops.tanh(g * (1 / big_r)) * (big_r * inv) for g in gaps]
+            # tanh(g / gap_scale) keeps the order of the gaps, so the sign of their maximum (the
+            # exact answer up to the smoothing) is unchanged, and is steep where it matters
+            parts += [ops.tanh(g * (1 / self.gap_scale)) for g in gaps]
         return ops.cat(parts)
 
 

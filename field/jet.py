@@ -3,8 +3,8 @@
 An input encoding written once against an :class:`Ops` namespace runs on three backends:
 
 - torch (training): values ``(K, n)`` tensors;
-- :class:`Jet` (the fast export's numerics): value ``(K, n)``, gradient ``(K, n, d)`` and Hessian
-  ``(K, n, d, d)`` of every feature with respect to the ``d`` inputs of its sample, float64;
+- :class:`Jet` (the fast export's numerics): value ``(K, n)``, gradient and Hessian of every
+  feature with respect to the inputs of its sample it depends on, float64;
 - CasADi (the plain export): one sample at a time, values ``(n x 1)`` MX column vectors.
 
 Samples never mix, so a jet's derivatives are per sample. Constants broadcast along the feature
@@ -21,34 +21,62 @@ import torch
 
 
 class Jet:
-    """Value, gradient and Hessian of ``n`` features of each of ``K`` samples (``d`` inputs)."""
+    """Value, gradient and Hessian of ``n`` features of each of ``K`` samples.
 
-    __slots__ = ("v", "g", "h")
+    Derivatives are kept only with respect to the inputs ``idx`` the features depend on (sorted
+    input indices, m of the sample's d inputs): ``g (K, n, m)``, ``h (K, n, m, m)``. Most
+    intermediate quantities of an encoding depend on a few inputs, which keeps the Hessian arrays
+    small; :meth:`full` expands to all d inputs.
+    """
+
+    __slots__ = ("v", "g", "h", "idx")
     __array_priority__ = 100  # numpy arrays on the left defer to Jet's reflected operators
 
-    def __init__(self, v: np.ndarray, g: np.ndarray, h: np.ndarray):
-        self.v, self.g, self.h = v, g, h
+    def __init__(self, v: np.ndarray, g: np.ndarray, h: np.ndarray, idx: tuple[int, ...]):
+        self.v, self.g, self.h, self.idx = v, g, h, idx
 
     @staticmethod
     def variable(x: np.ndarray, i: int) -> Jet:
         """Input column ``i`` of ``x (K, d)`` as a ``(K, 1)`` jet."""
-        k, d = x.shape
-        g = np.zeros((k, 1, d))
-        g[:, 0, i] = 1.0
-        return Jet(x[:, i : i + 1].copy(), g, np.zeros((k, 1, d, d)))
+        k = x.shape[0]
+        return Jet(x[:, i : i + 1].copy(), np.ones((k, 1, 1)), np.zeros((k, 1, 1, 1)), (i,))
+
+    def on(self, idx: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient and Hessian with respect to the inputs ``idx`` (a superset of ``self.idx``)."""
+        if idx == self.idx:
+            return self.g, self.h
+        pos = [idx.index(i) for i in self.idx]
+        k, n = self.v.shape
+        g = np.zeros((k, n, len(idx)))
+        h = np.zeros((k, n, len(idx), len(idx)))
+        g[:, :, pos] = self.g
+        h[:, :, np.array(pos)[:, None], np.array(pos)[None, :]] = self.h
+        return g, h
+
+    def full(self, d: int) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient ``(K, n, d)`` and Hessian ``(K, n, d, d)`` with respect to all d inputs."""
+        return self.on(tuple(range(d)))
 
     # -- arithmetic ---------------------------------------------------------------------------
     def __add__(self, o):
         if isinstance(o, Jet):
-            return Jet(self.v + o.v, self.g + o.g, self.h + o.h)
+            idx = _union(self.idx, o.idx)
+            (ga, ha), (gb, hb) = self.on(idx), o.on(idx)
+            return Jet(self.v + o.v, ga + gb, ha + hb, idx)
+        v = self.v + o
+        if v.shape == self.v.shape:
+            return Jet(v, self.g, self.h, self.idx)
         return Jet(
-            self.v + o, np.broadcast_to(self.g, self._gshape(o)), np.broadcast_to(self.h, self._hshape(o))
+            v,
+            np.broadcast_to(self.g, v.shape + self.g.shape[-1:]),
+            np.broadcast_to(self.h, v.shape + self.h.shape[-2:]),
+            self.idx,
         )
 
     __radd__ = __add__
 
     def __neg__(self):
-        return Jet(-self.v, -self.g, -self.h)
+        return Jet(-self.v, -self.g, -self.h, self.idx)
 
     def __sub__(self, o):
         return self + (-o)
@@ -58,17 +86,13 @@ class Jet:
 
     def __mul__(self, o):
         if isinstance(o, Jet):
-            ga, gb = self.g, o.g
+            idx = _union(self.idx, o.idx)
+            (ga, ha), (gb, hb) = self.on(idx), o.on(idx)
             cross = ga[..., :, None] * gb[..., None, :]
-            h = (
-                self.h * o.v[..., None, None]
-                + o.h * self.v[..., None, None]
-                + cross
-                + np.swapaxes(cross, -1, -2)
-            )
-            return Jet(self.v * o.v, ga * o.v[..., None] + gb * self.v[..., None], h)
+            h = ha * o.v[..., None, None] + hb * self.v[..., None, None] + cross + np.swapaxes(cross, -1, -2)
+            return Jet(self.v * o.v, ga * o.v[..., None] + gb * self.v[..., None], h, idx)
         c = np.asarray(o, dtype=np.float64)
-        return Jet(self.v * c, self.g * c[..., None], self.h * c[..., None, None])
+        return Jet(self.v * c, self.g * c[..., None], self.h * c[..., None, None], self.idx)
 
     __rmul__ = __mul__
 
@@ -77,23 +101,23 @@ class Jet:
             return self * o.apply(lambda y: (1 / y, -1 / y**2, 2 / y**3))
         return self * (1.0 / np.asarray(o, dtype=np.float64))
 
-    def _gshape(self, o):
-        return np.broadcast_shapes(self.v.shape, np.shape(o)) + self.g.shape[-1:]
-
-    def _hshape(self, o):
-        return np.broadcast_shapes(self.v.shape, np.shape(o)) + self.h.shape[-2:]
-
     # -- element-wise functions ---------------------------------------------------------------
     def apply(self, fn) -> Jet:
         """``f`` applied element-wise; ``fn(v) -> (f(v), f'(v), f''(v))``."""
         f0, f1, f2 = fn(self.v)
         g = self.g * f1[..., None]
         h = self.h * f1[..., None, None] + (f2[..., None, None] * self.g[..., :, None]) * self.g[..., None, :]
-        return Jet(f0, g, h)
+        return Jet(f0, g, h, self.idx)
 
     def linear(self, w: np.ndarray) -> Jet:
         """Per-sample ``w @ features`` for ``w (m, n)``: a ``(K, m)`` jet."""
-        return Jet(self.v @ w.T, np.einsum("knd,mn->kmd", self.g, w), np.einsum("knab,mn->kmab", self.h, w))
+        return Jet(
+            self.v @ w.T, np.einsum("knd,mn->kmd", self.g, w), np.einsum("knab,mn->kmab", self.h, w), self.idx
+        )
+
+
+def _union(a: tuple[int, ...], b: tuple[int, ...]) -> tuple[int, ...]:
+    return a if a == b else tuple(sorted(set(a) | set(b)))
 
 
 def _sin(v):
@@ -186,10 +210,13 @@ class JetOps(Ops):
         return np.asarray(values, dtype=np.float64).reshape(1, -1)
 
     def cat(self, parts):
+        idx = tuple(sorted(set().union(*(p.idx for p in parts))))
+        gh = [p.on(idx) for p in parts]
         return Jet(
             np.concatenate([p.v for p in parts], axis=1),
-            np.concatenate([p.g for p in parts], axis=1),
-            np.concatenate([p.h for p in parts], axis=1),
+            np.concatenate([g for g, _ in gh], axis=1),
+            np.concatenate([h for _, h in gh], axis=1),
+            idx,
         )
 
     def linear(self, x, w):
