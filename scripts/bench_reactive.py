@@ -7,7 +7,8 @@ set-up and the receding-horizon loop) and the median time of one planning cycle,
 verdict: ``commonroad_dc.feasibility.solution_checker.valid_solution`` on the KS solution of
 ``extra["commonroad_states"]`` (vehicle type of the run, cost function JB1), with each of its parts run on
 its own (initial state, goal, obstacle collision, road boundary, feasibility) so that every failing part
-shows. Needs the peers environment (``pip install '.[dev,commonroad,peers]'``).
+shows (``dnfomp_nlp.commonroad.check_solution``). Needs the peers environment
+(``pip install '.[dev,commonroad,peers]'``).
 
     python scripts/bench_reactive.py [--dir ../shared/scenarios/commonroad] [--json out.json]
 """
@@ -33,7 +34,6 @@ from compare import peers_reactive as rp  # noqa: E402
 from dnfomp_nlp.geometry import check_trajectory, collision_mask  # noqa: E402
 
 DEFAULT_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "scenarios" / "commonroad"
-PARTS = ("initial_state", "goal", "obstacle_collision", "road_boundary", "feasibility")
 
 
 def _first_line(err: BaseException) -> str:
@@ -52,7 +52,11 @@ def load_scenario(path: Path):
 
 
 def commonroad_verdict(path: Path, out) -> dict:
-    """valid_solution and each of its parts on the run's KS states; part -> "ok" or the failure."""
+    """``dnfomp_nlp.commonroad.check_solution`` (valid_solution part by part) on the run's KS states.
+
+    The solution is built from ``extra["commonroad_states"]`` as they are (KS, the run's vehicle type,
+    cost function JB1), not refitted.
+    """
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.common.solution import (
         CostFunction,
@@ -62,36 +66,22 @@ def commonroad_verdict(path: Path, out) -> dict:
         VehicleType,
     )
     from commonroad.scenario.trajectory import Trajectory as CrTrajectory
-    from commonroad_dc.feasibility import solution_checker as sc
+
+    from dnfomp_nlp.commonroad.checker import check_solution
 
     states = out.extra["commonroad_states"]
     if len(states) < 2:
-        return {"accepted": False, "reason": "no trajectory (no step executed)"}
-    cr, problems = CommonRoadFileReader(str(path)).open()
+        return {"accepted": False, "reason": "no trajectory (no step executed)", "failed": []}
     pps = PlanningProblemSolution(planning_problem_id=out.extra["planning_problem_id"],
                                   vehicle_type=VehicleType(out.extra["vehicle_type"]),
                                   vehicle_model=VehicleModel.KS, cost_function=CostFunction.JB1,
                                   trajectory=CrTrajectory(states[0].time_step, states))
-    solution = Solution(cr.scenario_id, [pps])
-    checks = {
-        "initial_state": lambda: sc.starts_at_correct_state(solution, problems),
-        "goal": lambda: sc.goal_reached(cr, problems, solution),
-        "obstacle_collision": lambda: not sc.obstacle_collision(cr, problems, solution),
-        "road_boundary": lambda: not sc.boundary_collision(cr, problems, solution),
-        "feasibility": lambda: all(r[0] for r in sc.solution_feasible(solution, cr.dt, problems).values()),
-    }
-    parts = {}
-    for name, check in checks.items():
-        try:
-            parts[name] = "ok" if check() else "failed"
-        except Exception as err:  # noqa: BLE001 -- the checker raises on a failed part
-            parts[name] = _first_line(err)
-    try:
-        accepted = bool(sc.valid_solution(cr, problems, solution)[0])
-    except Exception:  # noqa: BLE001
-        accepted = False
-    failed = [k for k, v in parts.items() if v != "ok"]
-    return {"accepted": accepted, "parts": parts, "reason": ", ".join(failed) if failed else ""}
+    cr, _ = CommonRoadFileReader(str(path)).open()
+    verdict = check_solution(Solution(cr.scenario_id, [pps]), path)
+    return {"accepted": bool(verdict["accepted"]), "failed": verdict["failed"],
+            "reason": ", ".join(verdict["failed"]) + (f" (step {verdict['infeasible_step']})"
+                                                      if verdict.get("infeasible_step") is not None else ""),
+            "verdict": verdict}
 
 
 def bench_one(path: Path, config: rp.ReactiveConfig) -> dict:
