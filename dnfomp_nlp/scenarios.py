@@ -358,7 +358,10 @@ def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
     obs = _time_crossing_car(rng, route, road_x, road_y, bounds)
     if obs is None:
         return None
-    scenario = static.with_moving_obstacles((obs,))
+    try:  # (a Scenario that checks its start against the cars at t = 0 raises here)
+        scenario = static.with_moving_obstacles((obs,))
+    except ValueError:
+        return None
     if not _free_start_goal(scenario):
         return None
     if not all(_is_timing_test(scenario, r) for r in routes):
