@@ -16,9 +16,9 @@ the drivability checker accepts as a feasible trajectory:
   tracking the plan's footprint centres and headings. Constraints, each with the relative margin
   ``LIMIT_MARGIN`` inside the vehicle's limit: steering angle and steering rate, acceleration
   (and ``a v <= a_max v_switch``, the engine limit the KS model clips to), the friction circle
-  ``a^2 + (v psi')^2 <= a_max^2`` that the checker tests, 0 <= v <= v_max; when the scenario has a
-  goal region, the last state inside its box, heading tolerance and speed window (dropped, and said
-  so, when that makes the fit infeasible).
+  ``a^2 + (v psi')^2 <= a_max^2`` that the checker tests, 0 <= v <= v_max; when the plan ends in
+  the scenario's goal region (or within ``GOAL_SNAP`` of it), the last state inside its box, heading
+  tolerance and speed window (dropped, and said so, when that makes the fit infeasible).
 - The output: states whose position is the footprint centre (CommonRoad's KS state position, see
   ``vehicle``), their inputs, and how far the converted motion departs from the plan.
 
@@ -47,6 +47,7 @@ LIMIT_MARGIN = 0.02  # relative margin kept inside each vehicle limit (the check
 HEADING_WEIGHT = 10.0  # m^2 per rad^2: 0.1 rad off counts like 0.32 m off
 INPUT_WEIGHT = 1e-3  # on steering rate (rad/s)^2 and acceleration (m/s^2)^2 / 100, per step
 SMOOTH_WEIGHT = 1e-2  # on the change of steering rate and acceleration between steps
+GOAL_SNAP = 0.5  # m (and rad): a plan ending this close to the goal region is pulled into it
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,6 +152,24 @@ class _Limits:
             float(p.longitudinal.v_max),
             float(p.longitudinal.v_switch),
         )
+
+
+def _goal_constraint(scenario, end: np.ndarray):
+    """The goal region as the fit's terminal constraint, when the plan's end ``end`` (x, y, theta)
+    lies in it or within ``GOAL_SNAP`` m / rad of it; None otherwise (a plan that misses the goal is
+    converted as it is, and the checker says so)."""
+    gr, g = scenario.goal_region, scenario.goal
+    if gr.is_point and gr.speed is None:
+        return None
+    c, s = math.cos(g.theta), math.sin(g.theta)
+    du, dv = end[0] - g.x, end[1] - g.y
+    along, across = c * du + s * dv, -s * du + c * dv
+    turn = abs(float(wrap_angle(end[2] - g.theta)))
+    near = (abs(along) <= gr.half_length + GOAL_SNAP and abs(across) <= gr.half_width + GOAL_SNAP
+            and turn <= gr.heading_tolerance + GOAL_SNAP)  # fmt: skip
+    if not near:
+        return None
+    return (g.x, g.y, g.theta, gr.half_length, gr.half_width, gr.heading_tolerance, gr.speed)
 
 
 def _grid_reference(trajectory: Trajectory, dt: float) -> tuple[int, np.ndarray]:
@@ -337,11 +356,7 @@ def ks_states(
     v0 = st.v if st.v is not None else float(trajectory.speeds[0])
     psi0 = float(st.theta)
     x0 = np.array([st.x - lim.b * math.cos(psi0), st.y - lim.b * math.sin(psi0), 0.0, v0, psi0])
-    gr = scenario.goal_region
-    goal = None
-    if not gr.is_point or gr.speed is not None:
-        g = scenario.goal
-        goal = (g.x, g.y, g.theta, gr.half_length, gr.half_width, gr.heading_tolerance, gr.speed)
+    goal = _goal_constraint(scenario, ref[-1])
     xv, uv, status = _fit(ref, x0, lim, float(step), goal)
     constrained = goal is not None
     if goal is not None and status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
