@@ -49,8 +49,8 @@ planner's own goal check: commonroad-io's ``GoalRegion.is_reached`` on the centr
 is kinematically feasible and collision-free), "projection_domain" (the car left the reference path's
 projection domain) and "planner_error" (any other exception inside the planner or its route and
 coordinate-system packages) -> FAILED; "time_limit" -> TIME_LIMIT. A failure never raises: the
-trajectory is what was executed up to then (or ``initial`` when not even one step was), and the message
-says which.
+trajectory is what was executed up to then (when not even one step was: the start pose held for one
+time step, which the verification then finds short of the goal, and the message says so).
 
 :func:`register` adds ``reactive`` to ``dnfomp_nlp.registry.METHODS`` when the planner imports;
 importing this module imports none of the CommonRoad packages and registers nothing.
@@ -197,6 +197,13 @@ def centre_poses(states, wb_rear_axle: float, k0: int, dt: float) -> np.ndarray:
     x = p[:, 0] + wb_rear_axle * np.cos(p[:, 2])
     y = p[:, 1] + wb_rear_axle * np.sin(p[:, 2])
     return np.stack([x, y, p[:, 2], (p[:, 3] - k0) * dt], axis=1)
+
+
+def standstill(initial_state, dt: float) -> Trajectory:
+    """The CommonRoad initial state's pose (its position is the vehicle centre) at t = 0 and t = dt."""
+    x, y = (float(v) for v in initial_state.position)
+    th = float(initial_state.orientation)
+    return Trajectory([x, x], [y, y], [th, th], [0.0, dt])
 
 
 # ----------------------------------------------------------------------------- the planner's packages
@@ -349,9 +356,9 @@ def _drive(planner, rp, last_step: int | None, t_start: float, max_seconds: floa
 def run_reactive(scenario, initial: Trajectory | None, seed: int, config: ReactiveConfig) -> MethodOutput:
     """Run the reactive planner on the scenario's CommonRoad file (see the module docstring).
 
-    scenario: a ``Scenario`` whose ``source`` names a CommonRoad file (else ValueError). initial: used
-    only as the returned trajectory when the planner fails before its first step. seed: unused (the
-    planner is deterministic). Raises ImportError when the planner is not installed.
+    scenario: a ``Scenario`` whose ``source`` names a CommonRoad file (else ValueError). initial: not
+    used (the planner makes its own reference path). seed: unused (the planner is deterministic).
+    Raises ImportError when the planner is not installed.
     """
     path, problem_id = parse_source(getattr(scenario, "source", None))
     pk = _packages()
@@ -385,8 +392,8 @@ def run_reactive(scenario, initial: Trajectory | None, seed: int, config: Reacti
     if len(states) >= 2:
         traj = Trajectory.from_poses(centre_poses(states, wb_rear, k0, dt))
     else:
-        traj = initial
-        message += "; no step was executed: the trajectory is the start trajectory given to the method"
+        traj = standstill(problem.initial_state, dt)
+        message += "; no step was executed: the trajectory is the start pose held for one time step"
     extra = {
         "outcome": outcome,
         "scenario_path": str(path),

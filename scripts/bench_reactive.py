@@ -94,10 +94,10 @@ def bench_one(path: Path, config: rp.ReactiveConfig) -> dict:
            "cycles": out.iterations,
            "cycle_median_s": statistics.median([r["plan_s"] for r in out.trace]) if out.trace else math.nan,
            "steps": len(out.extra["commonroad_states"]),
-           "duration_s": out.trajectory.duration if out.trajectory is not None else math.nan}
-    if load_error or out.trajectory is None or not out.extra["commonroad_states"]:
+           "duration_s": out.trajectory.duration}
+    if load_error or len(out.extra["commonroad_states"]) < 2:
         row.update(geometry="n/a", geometry_at_steps="n/a",
-                   geometry_note=load_error or "no trajectory")
+                   geometry_note=load_error or "no step executed")
     else:
         report = check_trajectory(scenario, out.trajectory)
         at_steps = not bool(np.any(collision_mask(scenario, out.trajectory.poses)))

@@ -19,7 +19,6 @@ from dnfomp_nlp.geometry import collision_mask
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import EgoSpec, MovingObstacle, Scenario, StartGoalPose
 from dnfomp_nlp.scenarios import SCENARIOS
-from dnfomp_nlp.trajectory import Trajectory
 from formulations.status import Status
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -204,10 +203,12 @@ def test_start_behind_the_reference_path_is_a_projection_domain_failure(tmp_path
     # the route's reference path starts at the ego's centre (x = 0.5): its rear axle, 1.42 m behind, is
     # outside the projection domain (ZAM-Ramp-1_1-T-1 and USA_Peach-4_8_T-1 fail this way)
     path = _write_road(tmp_path / "ZAM_ReactiveTest-1_3_T-1.xml", ego_x0=0.5, goal_steps=(40, 110))
-    initial = Trajectory([0.5, 1.5], [0.0, 0.0], [0.0, 0.0], [0.0, 0.1])
-    out = rp.run_reactive(_scenario(path, 0.5), initial, 0, ReactiveConfig())
+    out = rp.run_reactive(_scenario(path, 0.5), None, 0, ReactiveConfig())
     assert out.status is Status.FAILED and out.extra["outcome"] == "projection_domain", out.message
-    assert out.trajectory is initial and "no step was executed" in out.message
+    assert "no step was executed" in out.message
+    (only,) = out.extra["commonroad_states"]  # the initial state, back at the vehicle centre
+    np.testing.assert_allclose(only.position, [0.5, 0.0], atol=1e-9)
+    np.testing.assert_allclose(out.trajectory.poses, [[0.5, 0, 0, 0], [0.5, 0, 0, DT]], atol=1e-12)
 
 
 @needs_planner
