@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from compare.records import atomic_path
 from compare.sim import (
     COMFORT_ZONES,
     PAPER_COMFORT_BOUND,
@@ -193,8 +194,9 @@ def plot_stiffness(rows: dict[float, dict], path, title: str | None = None) -> P
 def _save(fig, path) -> Path:
     import matplotlib.pyplot as plt
 
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    try:
+        with atomic_path(path) as tmp:  # an interrupted save leaves no truncated image
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)
+    return Path(path)

@@ -28,6 +28,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch, Polygon, Rectangle  # noqa: E402
 
+from compare.records import atomic_path  # noqa: E402
 from dnfomp_nlp.geometry import clearances, collision_mask, rectangle_corners  # noqa: E402
 from dnfomp_nlp.trajectory import Trajectory  # noqa: E402
 
@@ -50,11 +51,13 @@ def _trajectory(record: Record) -> Trajectory | None:
 
 
 def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=_DPI, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    """Save ``fig`` atomically (an interrupted save leaves no truncated image) and close it."""
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=_DPI, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return Path(path)
 
 
 def draw_map(ax, scenario) -> None:
@@ -410,12 +413,13 @@ def animate(scenario, records: Sequence[Record], path: Path, fps: int = 10, max_
     frame(0)
     fig.canvas.draw()
     fig.set_layout_engine("none")  # lay out once: constrained layout on every frame costs most of the time
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     writer = PillowWriter(fps=fps)
-    with writer.saving(fig, str(path), dpi=70):
-        for i in range(len(times)):  # one draw per frame (FuncAnimation adds an idle redraw)
-            frame(i)
-            writer.grab_frame()
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp, writer.saving(fig, str(tmp), dpi=70):
+            for i in range(len(times)):  # one draw per frame (FuncAnimation adds an idle redraw)
+                frame(i)
+                writer.grab_frame()
+    finally:
+        plt.close(fig)
+    path = Path(path)
     return path

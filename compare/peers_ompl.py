@@ -11,8 +11,8 @@ What it ignores, by construction: the moving obstacles and time. The path is tim
 the constant desired speed (``Trajectory.with_times_at_speed``) and then verified and scored by
 ``plan()`` like every other method, so a collision with the moving car shows in the table.
 
-This module registers ``ompl`` in ``dnfomp_nlp.registry.METHODS`` only when the bindings import;
-``AVAILABLE`` says whether they did.
+:func:`register` adds ``ompl`` to ``dnfomp_nlp.registry.METHODS`` when the bindings import
+(``AVAILABLE`` says whether they did); :func:`compare.peers.register_peers` calls it.
 """
 
 from __future__ import annotations
@@ -176,5 +176,12 @@ def run_ompl(scenario, initial: Trajectory, seed: int, config: OmplConfig) -> Me
     )
 
 
-if AVAILABLE and "ompl" not in METHODS:
-    register_method("ompl", OmplConfig, describe())(run_ompl)
+def register() -> bool:
+    """Add the method ``ompl`` to ``dnfomp_nlp.registry.METHODS`` when the bindings import.
+
+    Called by :func:`compare.peers.register_peers`; importing this module registers nothing.
+    Idempotent. Returns whether ``ompl`` is registered.
+    """
+    if AVAILABLE and "ompl" not in METHODS:
+        register_method("ompl", OmplConfig, describe())(run_ompl)
+    return "ompl" in METHODS

@@ -1,16 +1,23 @@
 """Run records: what one (method, seed) run leaves behind, and the files they are written to.
 
 Every run is one record whatever happened (OMPL Benchmark style): a run that raised is a record with
-status ``"error"`` and its message, never a missing row. Analysis (tables, figures) reads records only.
+status ``"error"`` and its message, never a missing row; a run stopped by Ctrl-C is a record with
+status ``"interrupted"`` and ``finished: false``. Analysis (tables, figures) reads records only.
 
-Files written by :func:`write_all` into an output folder:
+Files in an output folder:
 
-- ``results.json``: ``{"scenario": <Scenario.to_dict() or None>, "scenarios": {name: dict},
-  "runs": [record, ...]}``; ``scenario`` is set when every run used the same scenario (not for
-  ``random``, where each seed has its own map, listed in ``scenarios``).
-- ``runs.csv``: one flat row per run (:func:`flat_row`), NaN where a value is missing.
-- ``trace.csv``: per-iteration progress (:func:`trace_rows`).
-- ``experiment.json``: versions, git revision, host, seeds, configs, command line, date.
+- ``runs.jsonl``: the journal, one JSON line per run appended (flushed and synced) as the run ends,
+  with ``run_key`` (what ``--resume`` matches) and ``trace`` (the raw per-iteration rows) besides the
+  record's keys. :func:`read_journal` skips a torn last line.
+- written at the end by :func:`write_all`, each atomically (a temporary file in the same folder, then
+  ``os.replace``), so a reader sees the old file or the new one, never a partial one:
+  ``results.json``: ``{"complete": bool, "planned": int, "scenario": <Scenario.to_dict() or None>,
+  "scenarios": {name: dict}, "runs": [record, ...]}``; ``complete`` is false when the sweep was
+  interrupted (``runs`` then holds fewer than ``planned`` finished runs); ``scenario`` is set when
+  every run used the same scenario (not for ``random``, where each seed has its own map).
+  ``runs.csv``: one flat row per run (:func:`flat_row`), NaN where a value is missing.
+  ``trace.csv``: per-iteration progress (:func:`trace_rows`).
+  ``experiment.json``: versions, git revision, host, seeds, configs, command line, date.
 
 In JSON, non-finite numbers (NaN, inf) are written as ``null`` so that strict parsers read the file.
 """
@@ -24,15 +31,18 @@ import json
 import math
 import os
 import platform
+import secrets
 import subprocess
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 ERROR_STATUS = "error"
+INTERRUPTED_STATUS = "interrupted"
 
 METRIC_KEYS = (
     "length", "cusps", "max_curvature", "normalized_curvature", "aol", "duration", "mean_speed",
@@ -41,8 +51,9 @@ METRIC_KEYS = (
 RESIDUAL_KEYS = ("nonholonomic", "velocity", "speed_excess", "curvature", "backward", "min_dt")
 TIMING_KEYS = ("astar", "field_training", "build", "solve", "verification", "total")
 SCALAR_KEYS = (
-    "scenario", "method", "seed", "status", "converged", "collision_free", "min_clearance_static",
-    "min_clearance_moving", "iterations", "objective", "cost", "rounds",
+    "scenario", "method", "seed", "status", "finished", "converged", "collision_free",
+    "min_clearance_static", "min_clearance_moving", "iterations", "objective", "cost", "rounds",
+    "jobs_on_host",
 )
 TRACE_KEYS = ("scenario", "method", "seed", "iter", "wall_s", "objective", "violation")
 NESTED = ("metrics", "residuals", "timings", "drive")
@@ -53,7 +64,7 @@ PACKAGES = ("numpy", "torch", "casadi", "osqp", "scipy", "shapely", "matplotlib"
 def run_record(result: Any, scenario_name: str | None = None, cost: float | None = None) -> dict[str, Any]:
     """The JSON record of one ``dnfomp_nlp.planning.PlanResult``.
 
-    Keys: scenario, method, seed, status, converged, collision_free, first_collision,
+    Keys: scenario, method, seed, status, finished (True), converged, collision_free, first_collision,
     min_clearance_static, min_clearance_moving (m), metrics, residuals, timings (s), iterations,
     objective (the method's own), cost (``formulations.problem.trajectory_cost`` of the final
     trajectory, the same for every method; None when not given), rounds, message, trajectory
@@ -65,6 +76,7 @@ def run_record(result: Any, scenario_name: str | None = None, cost: float | None
         "method": result.method,
         "seed": int(result.seed),
         "status": str(result.status),
+        "finished": True,
         "converged": bool(result.converged),
         "collision_free": bool(report.collision_free),
         "first_collision": report.first_collision,
@@ -82,14 +94,19 @@ def run_record(result: Any, scenario_name: str | None = None, cost: float | None
     }
 
 
-def failed_record(scenario_name: str, method: str, seed: int, error: BaseException | str) -> dict[str, Any]:
-    """The record of a run that raised: status ``"error"``, the message, no numbers, no trajectory."""
+def failed_record(scenario_name: str, method: str, seed: int, error: BaseException | str,
+                  status: str = ERROR_STATUS) -> dict[str, Any]:
+    """The record of a run that raised: status ``"error"``, the message, no numbers, no trajectory.
+
+    With ``status=INTERRUPTED_STATUS``: a run stopped by Ctrl-C, ``finished`` False.
+    """
     message = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
     return {
         "scenario": scenario_name,
         "method": method,
         "seed": int(seed),
-        "status": ERROR_STATUS,
+        "status": status,
+        "finished": status != INTERRUPTED_STATUS,
         "converged": False,
         "collision_free": None,
         "first_collision": None,
@@ -174,13 +191,37 @@ def run_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
     return columns(rows, standard)
 
 
+# ----------------------------------------------------------------------------- atomic files
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` (same suffix, so writers that read it pick the format) that
+    replaces ``path`` with ``os.replace`` when the block ends without an exception; removed otherwise."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # a fresh name, created by the writer itself (so the folder's usual permissions apply)
+    tmp = path.parent / f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}"
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_text(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
 def write_csv(path: Path, rows: Sequence[dict[str, Any]], header: Sequence[str]) -> Path:
-    """Write ``rows`` under ``header``; a missing key is written as NaN."""
-    with open(path, "w", newline="") as fh:
+    """Write ``rows`` under ``header`` atomically; a missing key is written as NaN."""
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(header), restval="nan")
         writer.writeheader()
         writer.writerows(rows)
-    return path
+    return Path(path)
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -210,14 +251,57 @@ def jsonable(value: Any) -> Any:
 
 
 def write_json(path: Path, data: Any) -> Path:
-    path.write_text(json.dumps(jsonable(data), indent=1, allow_nan=False))
-    return path
+    """Write ``data`` as strict JSON (non-finite numbers as null), atomically."""
+    return write_text(path, json.dumps(jsonable(data), indent=1, allow_nan=False))
 
 
-def results_document(scenarios: dict[str, dict], records: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The results.json document; ``scenarios`` maps scenario name -> ``Scenario.to_dict()``."""
+def results_document(scenarios: dict[str, dict], records: Sequence[dict[str, Any]],
+                     planned: int | None = None, complete: bool = True) -> dict[str, Any]:
+    """The results.json document; ``scenarios`` maps scenario name -> ``Scenario.to_dict()``.
+
+    planned: how many runs the sweep holds (default: ``len(records)``); complete: False when the
+    sweep was interrupted before every planned run finished.
+    """
     single = next(iter(scenarios.values())) if len(scenarios) == 1 else None
-    return {"scenario": single, "scenarios": scenarios, "runs": list(records)}
+    return {"complete": bool(complete), "planned": int(len(records) if planned is None else planned),
+            "scenario": single, "scenarios": scenarios, "runs": list(records)}
+
+
+# ----------------------------------------------------------------------------- journal
+JOURNAL = "runs.jsonl"
+
+
+class Journal:
+    """Append-only ``runs.jsonl``: one JSON line per finished (or interrupted) run, flushed and synced
+    to disk before :meth:`append` returns, so that a crash loses no finished run."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def append(self, entry: dict[str, Any]) -> None:
+        line = json.dumps(jsonable(entry), allow_nan=False)
+        with open(self.path, "a") as fh:
+            fh.write(line + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def read_journal(path: Path) -> list[dict[str, Any]]:
+    """The entries of a ``runs.jsonl`` (none when it does not exist); a line that does not parse (a
+    torn write at a crash) is skipped."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    entries = []
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict):
+            entries.append(entry)
+    return entries
 
 
 def load_results(path: Path) -> dict[str, Any]:
@@ -290,12 +374,16 @@ def write_all(
     records: Sequence[dict[str, Any]],
     traces: Sequence[dict[str, Any]],
     experiment: dict[str, Any],
+    planned: int | None = None,
+    complete: bool = True,
 ) -> dict[str, Path]:
-    """Write results.json, runs.csv, trace.csv and experiment.json into ``out_dir`` (created)."""
+    """Write results.json, runs.csv, trace.csv and experiment.json into ``out_dir`` (created), each
+    atomically; ``planned`` / ``complete`` as in :func:`results_document`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = [flat_row(r) for r in records]
     return {
-        "results": write_json(out_dir / "results.json", results_document(scenarios, records)),
+        "results": write_json(out_dir / "results.json",
+                              results_document(scenarios, records, planned, complete)),
         "runs": write_csv(out_dir / "runs.csv", rows, run_columns(rows)),
         "trace": write_csv(out_dir / "trace.csv", traces, columns(traces, TRACE_KEYS)),
         "experiment": write_json(out_dir / "experiment.json", experiment),

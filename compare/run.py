@@ -1,22 +1,40 @@
-"""``python -m compare.run``: every method on the same scenario and seeds, then records, a table, figures.
+"""``python -m compare.run``: every method on the same scenarios and seeds, then records, a table, figures.
 
 Example::
 
     python -m compare.run --scenario crossing                  # default methods, 5 seeds
     python -m compare.run --scenario crossing --quick          # smoke run, well under a minute
     python -m compare.run --scenario my_map.json --methods ipopt,adam --seeds 0,3,7 --out out/
+    python -m compare.run --scenario maps/ --jobs 4            # every .json / .xml in maps/, 4 processes
+    python -m compare.run --scenario all --dask tcp://HOST:8786   # on a running Dask cluster
+    python -m compare.run --scenario all --resume              # after Ctrl-C: only the runs not recorded
 
-Per scenario the A* start is computed once and handed to every method (``initial=``); every method
-trains its own collision field from that start with its own seed. The outputs (results.json,
-runs.csv, trace.csv, experiment.json, table.txt and the figures) go to ``--out`` (default
-``results/<scenario>/``). Bad input is reported on one stderr line with exit status 2.
+Per scenario the A* start is computed once (before any run, so a scenario without a route fails at
+once) and handed to every method (``initial=``); every method trains its own collision field from
+that start with its own seed. ``random`` plans each seed on its own ``random_city(seed)``.
+
+Every input is checked before anything is computed (options, sizes, scenarios, A* starts, the
+output folder, the Dask scheduler): bad input is reported on one stderr line with exit status 2.
+
+Outputs in ``--out`` (default ``results/<scenario>/``; one sub-folder per scenario for ``all`` or a
+folder of scenarios): ``runs.jsonl`` (each run appended as it ends), then ``results.json``,
+``runs.csv``, ``trace.csv``, ``experiment.json``, ``table.txt`` and the figures, each written
+atomically (see ``compare.records``). The outputs of an earlier run in the folder are removed when
+a new run starts (kept with ``--resume``, which reuses the runs of ``runs.jsonl`` that have the same
+scenario, method, seed and settings).
+
+Ctrl-C stops the run in progress within about a second (also inside an IPOPT solve), records it as
+``interrupted``, writes the records of the finished runs (``results.json`` says ``complete: false``)
+and exits with status 130. Exit status 1: every run raised.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -24,30 +42,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-import torch
-
-from compare import figures, records, tables
-from dnfomp_nlp.astar import astar_trajectory
-from dnfomp_nlp.planning import make_config, plan, problem_from_scenario
+from compare import records, sweep, tables
+from compare.options import find_paths, split_settings, typed_options
+from compare.peers import OPTIONAL_METHODS, register_peers
 from dnfomp_nlp.registry import METHODS
-from dnfomp_nlp.scenario import Scenario, load_scenario
-from dnfomp_nlp.scenarios import SCENARIOS, random_city
-from formulations.problem import trajectory_cost
 
-try:  # the optional OMPL peer registers the method "ompl" only when its bindings import
-    from compare import peers_ompl
-except ImportError:  # pragma: no cover - peers_ompl itself guards the ompl import
-    peers_ompl = None
-
+PROG = "python -m compare.run"
 DEFAULT_METHODS = ("ipopt", "sqp_osqp", "adam", "nfomp")
-OPTIONAL_METHODS = {
-    "ompl": "the method 'ompl' needs the OMPL bindings: pip install '.[peers]' (PyPI ompl 2.x)",
-}
 SPECIAL_SCENARIOS = ("random", "all")
+SCENARIO_SUFFIXES = (".json", ".xml")
 DEFAULT_SEEDS = 5
+DEFAULT_N_POSES = 100
 QUICK_N_POSES = 40
-#: --quick: smaller iteration budgets, applied only where the method's config has the field (the
-#: applied options are printed and recorded in experiment.json)
+#: plausible bounds of --n-poses (the NLP grows with it; 5000 ran 96 s before failing)
+N_POSES_RANGE = (3, 1000)
+MAX_JOBS = 256
+#: --quick: smaller iteration budgets, applied to every option of that name in the method's config
+#: tree (the applied options are printed and recorded in experiment.json)
 QUICK_OPTIONS: dict[str, dict[str, Any]] = {
     "ipopt": {"max_iter": 150},
     "sqp_osqp": {"max_iter": 60},
@@ -55,6 +66,13 @@ QUICK_OPTIONS: dict[str, dict[str, Any]] = {
     "nfomp": {"iterations": 400},
     "ompl": {"time_limit": 2.0},
 }
+#: wall-clock budgets (s) that end a run (or a round of it) early when the machine is loaded;
+#: --no-time-limits sets each to UNLIMITED_S so that a run's result does not depend on the load
+WALL_CLOCK_OPTIONS = ("time_budget_s", "max_wall_time", "max_seconds")
+UNLIMITED_S = 1e6
+#: the files an earlier run left in a folder (removed when a new run starts there)
+OUTPUT_FILES = ("results.json", "runs.csv", "trace.csv", "experiment.json", "table.txt", "paths.png",
+                "speeds.png", "convergence.png", "field_slice.png", "animation.gif", "acceleration.png")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -96,36 +114,20 @@ def parse_methods(text: str) -> list[str]:
     return names
 
 
-def parse_settings(items: Sequence[str], methods: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """``--set METHOD.KEY=VALUE`` items -> {method: {key: value}}; VALUE is read as JSON, else a string."""
-    out: dict[str, dict[str, Any]] = {m: {} for m in methods}
-    for item in items:
-        target, sep, raw = item.partition("=")
-        method, dot, key = target.partition(".")
-        if not sep or not dot or not key:
-            raise ValueError(f"--set expects METHOD.KEY=VALUE, got {item!r}")
-        if method not in out:
-            raise ValueError(f"--set {item!r}: method {method!r} is not among --methods "
-                             f"({', '.join(methods)})")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        out[method][key] = value
-    return out
-
-
 def build_parser() -> argparse.ArgumentParser:
+    from dnfomp_nlp.scenarios import SCENARIOS
+
     scenario_names = [*SCENARIOS, *SPECIAL_SCENARIOS]
     available = [m for m in DEFAULT_METHODS if m in METHODS]
     p = _Parser(
-        prog="python -m compare.run",
-        description="Run planning methods side by side on one scenario and seeds; write records, "
+        prog=PROG,
+        description="Run planning methods side by side on scenarios and seeds; write records, "
                     "a Table III-like summary and figures.",
     )
     p.add_argument("--scenario", required=True,
                    help=f"{', '.join(scenario_names)} ('random' = random_city(seed) per seed, 'all' = "
-                        "every built-in), or a scenario .json / CommonRoad .xml path")
+                        "every built-in), a scenario .json / CommonRoad .xml path, or a folder (every "
+                        ".json and .xml in it)")
     p.add_argument("--methods", type=str, default=",".join(available),
                    help=f"comma list of methods (registered: {', '.join(sorted(METHODS))}; default "
                         f"{','.join(available)})")
@@ -139,36 +141,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drive", action="store_true",
                    help="also drive every plan in the kinematic simulation (drive metrics, Fig. 4 plot)")
     p.add_argument("--n-poses", type=int, default=None,
-                   help=f"poses per trajectory (default 100; {QUICK_N_POSES} with --quick)")
-    p.add_argument("--set", dest="settings", action="append", default=[], metavar="METHOD.KEY=VALUE",
-                   help="a method config option, e.g. --set ipopt.max_iter=100 (repeatable)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+                   help=f"poses per trajectory, {N_POSES_RANGE[0]}..{N_POSES_RANGE[1]} (default "
+                        f"{DEFAULT_N_POSES}; {QUICK_N_POSES} with --quick)")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="METHOD.PATH=VALUE",
+                   help="a method config option, e.g. --set ipopt.max_iter=100 (repeatable); the value "
+                        "is read by the option's type")
+    p.add_argument("--no-time-limits", dest="time_limits", action="store_false",
+                   help=f"lift the wall-clock budgets ({', '.join(WALL_CLOCK_OPTIONS)}) to "
+                        f"{UNLIMITED_S:g} s, so that results do not depend on how loaded the machine is")
+    p.add_argument("--jobs", type=int, default=1,
+                   help=f"worker processes running (scenario, method, seed) runs at once (1..{MAX_JOBS}, "
+                        "default 1: in this process)")
+    p.add_argument("--dask", metavar="ADDRESS", default=None,
+                   help="run on an existing Dask cluster, e.g. tcp://HOST:8786 (pip install '.[cluster]')")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the runs already in <out>/runs.jsonl with the same scenario, method, seed "
+                        "and settings, and run only the others")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process (default 1, or DNFOMP_TORCH_THREADS)")
     return p
 
 
-# ----------------------------------------------------------------------------- the work
+# ----------------------------------------------------------------------------- settings
 @dataclass(frozen=True)
-class Job:
+class Group:
     """One output folder: a label and the scenario each seed is planned on."""
 
     label: str
-    scenario_for: Callable[[int], Scenario]
+    scenario_for: Callable[[int], Any]
     shared: bool  # True when every seed uses the same scenario
-
-
-def jobs_for(arg: str) -> list[Job]:
-    """The jobs of ``--scenario``; ValueError / OSError for a bad name or file."""
-    if arg == "all":
-        return [_fixed_job(name, SCENARIOS[name]()) for name in SCENARIOS]
-    if arg == "random":
-        return [Job("random", random_city, shared=False)]
-    scenario = load_scenario(arg)
-    label = arg if arg in SCENARIOS else Path(arg).stem
-    return [_fixed_job(label, scenario)]
-
-
-def _fixed_job(label: str, scenario: Scenario) -> Job:
-    return Job(label, lambda _seed: scenario, shared=True)
 
 
 @dataclass
@@ -176,33 +177,189 @@ class Settings:
     methods: list[str]
     seeds: list[int]
     n_poses: int
-    options: dict[str, dict[str, Any]]
-    quick: bool
-    animate: bool
-    drive: bool
+    options: dict[str, dict[str, Any]]  # method -> typed options (dotted path -> value)
+    quick: bool = False
+    animate: bool = False
+    drive: bool = False
+    time_limits: bool = True
+    jobs: int = 1
+    dask: str | None = None
+    resume: bool = False
+    threads: int = 1
+
+
+def _bounded_int(name: str, value: int, lo: int, hi: int) -> int:
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} must be between {lo} and {hi}, got {value}")
+    return value
 
 
 def resolve_settings(args: argparse.Namespace) -> Settings:
-    """Validated settings from the parsed arguments (ValueError on bad input)."""
+    """Validated settings from the parsed arguments; ValueError / TypeError naming the bad input."""
+    from dnfomp_nlp.planning import make_config
+    from field.threads import default_torch_threads
+
     methods = parse_methods(args.methods)
     if args.seeds is not None:
         seeds = parse_seeds(args.seeds)
     else:
         seeds = list(range(1 if args.quick else DEFAULT_SEEDS))
-    n_poses = args.n_poses if args.n_poses is not None else (QUICK_N_POSES if args.quick else 100)
-    if n_poses < 3:
-        raise ValueError(f"--n-poses must be at least 3, got {n_poses}")
-    if args.threads < 1:
-        raise ValueError(f"--threads must be at least 1, got {args.threads}")
-    options = parse_settings(args.settings, methods)
-    if args.quick:
-        for m in methods:
-            names = {f.name for f in dataclasses.fields(METHODS[m].config_cls)}
-            quick = {k: v for k, v in QUICK_OPTIONS.get(m, {}).items() if k in names}
-            options[m] = {**quick, **options[m]}
+    n_poses = args.n_poses
+    if n_poses is None:
+        n_poses = QUICK_N_POSES if args.quick else DEFAULT_N_POSES
+    _bounded_int("--n-poses", n_poses, *N_POSES_RANGE)
+    jobs = _bounded_int("--jobs", args.jobs, 1, MAX_JOBS)
+    if args.dask is not None and jobs != 1:
+        raise ValueError("--jobs and --dask exclude each other (the cluster's workers set the parallelism)")
+    threads = default_torch_threads() if args.threads is None else _bounded_int("--threads", args.threads, 1,
+                                                                                 os.cpu_count() or 1024)
+    texts = split_settings(args.settings, methods)
+    options = {m: typed_options(m, texts[m], make_config) for m in methods}
     for m in methods:
-        make_config(m, options[m])  # unknown or invalid options fail here, before anything runs
-    return Settings(methods, seeds, n_poses, options, args.quick, args.animate, args.drive)
+        default = make_config(m, {})
+        preset: dict[str, Any] = {}
+        if args.quick:
+            for name, value in QUICK_OPTIONS.get(m, {}).items():
+                preset.update({path: value for path in find_paths(default, {name})})
+        if not args.time_limits:
+            preset.update({path: UNLIMITED_S for path in find_paths(default, WALL_CLOCK_OPTIONS)})
+        explicit = {path.rsplit(".", 1)[-1] for path in options[m]}  # what the user set wins
+        preset = {k: v for k, v in preset.items() if k.rsplit(".", 1)[-1] not in explicit}
+        options[m] = {**preset, **options[m]}
+        make_config(m, options[m])  # the merged set must hold too
+    return Settings(methods, seeds, n_poses, options, quick=args.quick, animate=args.animate,
+                    drive=args.drive, time_limits=args.time_limits, jobs=jobs, dask=args.dask,
+                    resume=args.resume, threads=threads)
+
+
+def groups_for(arg: str) -> list[Group]:
+    """The output groups of ``--scenario``; ValueError / OSError for a bad name, file or folder."""
+    from dnfomp_nlp.scenario import load_scenario
+    from dnfomp_nlp.scenarios import SCENARIOS, random_city
+
+    if arg == "all":
+        return [_fixed(name, SCENARIOS[name]()) for name in SCENARIOS]
+    if arg == "random":
+        return [Group("random", random_city, shared=False)]
+    path = Path(arg)
+    if arg not in SCENARIOS and path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in SCENARIO_SUFFIXES)
+        if not files:
+            raise ValueError(f"--scenario {arg}: the folder holds no .json or .xml scenario")
+        groups, seen = [], set()
+        for file in files:
+            label = file.stem if file.stem not in seen else f"{file.stem}_{file.suffix[1:].lower()}"
+            seen.add(label)
+            groups.append(_fixed(label, _load(load_scenario, file)))
+        return groups
+    label = arg if arg in SCENARIOS else path.stem
+    return [_fixed(label, _load(load_scenario, arg))]
+
+
+def _load(load_scenario, where) -> Any:
+    try:
+        return load_scenario(where)
+    except (ValueError, TypeError, KeyError) as err:
+        text = str(err)
+        raise ValueError(text if str(where) in text else f"scenario {where}: {text}") from None
+
+
+def _fixed(label: str, scenario: Any) -> Group:
+    return Group(label, lambda _seed: scenario, shared=True)
+
+
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` and write a probe file in it; OSError naming the folder when that fails."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise OSError(f"--out {folder} is not writable: {err.strerror or err}") from None
+
+
+def _folder(out: Path | None, group: Group, n_groups: int) -> Path:
+    if out is None:
+        return Path("results") / group.label
+    return out / group.label if n_groups > 1 else out
+
+
+# ----------------------------------------------------------------------------- the sweep
+@dataclass
+class Plan:
+    """What a sweep will run: the specs, and per group its scenarios, A* starts and A* times."""
+
+    specs: list[sweep.RunSpec]
+    scenarios: dict[str, dict[str, Any]]  # group label -> scenario name -> Scenario
+    initials: dict[str, dict[str, Any]]  # group label -> scenario name -> Trajectory
+    astar_seconds: dict[str, dict[str, float]]
+    failed: dict[str, list[dict[str, Any]]]  # group label -> records of seeds that could not start
+
+
+def settings_key(scenario, method: str, seed: int, n_poses: int, config: Any) -> str:
+    """What ``--resume`` matches: a hash of the scenario's content, method, seed, poses and config."""
+    text = json.dumps(records.jsonable({"scenario": scenario.to_dict(), "method": method, "seed": seed,
+                                        "n_poses": n_poses, "config": dataclasses.asdict(config)}),
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def plan_sweep(groups: Sequence[Group], s: Settings) -> Plan:
+    """The runs of every group, with the A* starts computed now.
+
+    A fixed scenario without an A* route raises ValueError (bad input, before any run); a
+    ``random`` seed whose map or route fails becomes an ``error`` record for every method.
+    """
+    from dnfomp_nlp.astar import astar_trajectory
+    from dnfomp_nlp.planning import make_config
+
+    configs = {m: make_config(m, s.options[m]) for m in s.methods}
+    out = Plan([], {}, {}, {}, {})
+    for group in groups:
+        scen, inits, times, failed = {}, {}, {}, []
+        out.scenarios[group.label], out.initials[group.label] = scen, inits
+        out.astar_seconds[group.label], out.failed[group.label] = times, failed
+        for seed in s.seeds:
+            try:
+                scenario = group.scenario_for(seed)
+                if scenario.name not in inits:
+                    t0 = time.perf_counter()
+                    inits[scenario.name] = astar_trajectory(scenario, n_poses=s.n_poses)
+                    times[scenario.name] = time.perf_counter() - t0
+                    scen[scenario.name] = scenario
+            except (ValueError, MemoryError) as err:
+                if group.shared:
+                    raise ValueError(f"scenario {group.label!r}: no A* start: {_one_line(err)}") from None
+                failed += [records.failed_record(group.label, m, seed, err) for m in s.methods]
+                continue
+            for method in s.methods:
+                out.specs.append(sweep.RunSpec(
+                    index=len(out.specs), label=group.label, scenario=scenario, method=method, seed=seed,
+                    n_poses=s.n_poses, options=s.options[method], initial=inits[scenario.name],
+                    key=settings_key(scenario, method, seed, s.n_poses, configs[method]),
+                    keep_field=seed == s.seeds[0]))
+    return out
+
+
+def prepare_folder(folder: Path, resume: bool) -> dict[str, dict[str, Any]]:
+    """Remove an earlier run's outputs (so that none looks current while this run goes on); with
+    ``resume`` keep ``runs.jsonl`` and return its finished entries by run key."""
+    stale = [folder / name for name in OUTPUT_FILES if (folder / name).exists()]
+    for path in stale:
+        path.unlink()
+    journal = folder / records.JOURNAL
+    if not resume:
+        if journal.exists():
+            stale.append(journal)
+            journal.unlink()
+        entries = {}
+    else:
+        entries = {e["run_key"]: e for e in records.read_journal(journal)
+                   if e.get("run_key") and e.get("status") != records.INTERRUPTED_STATUS}
+    if stale:
+        print(f"{folder}/: removed the outputs of an earlier run ({', '.join(p.name for p in stale)})")
+    return entries
 
 
 def _progress(total: int):
@@ -218,76 +375,49 @@ class _NoBar:
     def update(self, n: int = 1) -> None:
         pass
 
-    def set_description(self, text: str) -> None:
-        pass
-
     def close(self) -> None:
         pass
 
 
-@dataclass
-class JobOutput:
-    scenarios: dict[str, Scenario]
-    records: list[dict[str, Any]]
-    traces: list[dict[str, Any]]
-    results: dict[tuple[str, int], Any]  # (method, seed) -> PlanResult, for the field figure
-    initials: dict[str, Any]
-    astar_seconds: dict[str, float]
+def execute_sweep(specs: Sequence[sweep.RunSpec], s: Settings, journals: dict[str, records.Journal],
+                  client=None) -> tuple[dict[int, sweep.Outcome], bool]:
+    """Run ``specs`` (serially, on ``s.jobs`` processes or on the Dask ``client``), journaling each
+    outcome as it arrives; returns (outcomes by spec index, interrupted)."""
+    outcomes: dict[int, sweep.Outcome] = {}
+    by_index = {spec.index: spec for spec in specs}
+    bar = _progress(len(specs))
 
+    def sink(outcome: sweep.Outcome) -> None:
+        outcomes[outcome.index] = outcome
+        journals[by_index[outcome.index].label].append({**outcome.record, "trace": outcome.trace})
+        bar.update()
 
-def run_job(job: Job, s: Settings) -> JobOutput:
-    """Every (method, seed) of one job; a run that raises becomes a record with status 'error'."""
-    out = JobOutput({}, [], [], {}, {}, {})
-    bar = _progress(len(s.methods) * len(s.seeds))
     try:
-        for seed in s.seeds:
-            try:
-                scenario = job.scenario_for(seed)
-                if scenario.name not in out.initials:
-                    t0 = time.perf_counter()
-                    out.initials[scenario.name] = astar_trajectory(scenario, n_poses=s.n_poses)
-                    out.astar_seconds[scenario.name] = time.perf_counter() - t0
-                    out.scenarios[scenario.name] = scenario
-            except ValueError as err:  # no layout or no A* route: every method fails on this seed
-                for method in s.methods:
-                    out.records.append(records.failed_record(job.label, method, seed, err))
-                    bar.update()
-                continue
-            for method in s.methods:
-                bar.set_description(f"{job.label}: {method} seed {seed}")
-                out.records.append(_one_run(scenario, method, seed, s, out))
-                bar.update()
+        if client is not None:
+            interrupted = sweep.run_dask(specs, sink, client)
+        elif s.jobs > 1:
+            interrupted = sweep.run_processes(specs, sink, s.jobs, s.threads)
+        else:
+            interrupted = sweep.run_serial(specs, sink)
+    except KeyboardInterrupt:  # between runs (e.g. while a record was being written)
+        interrupted = True
     finally:
         bar.close()
-    return out
+    return outcomes, interrupted
 
 
-def _one_run(scenario: Scenario, method: str, seed: int, s: Settings, out: JobOutput) -> dict[str, Any]:
-    try:
-        result = plan(scenario, method, seed, n_poses=s.n_poses, initial=out.initials[scenario.name],
-                      **s.options[method])
-    except Exception as err:  # noqa: BLE001 - the harness records any failure of a method and goes on
-        return records.failed_record(scenario.name, method, seed, err)
-    cost = trajectory_cost(result.trajectory.poses, problem_from_scenario(scenario, result.trajectory.n))
-    record = records.run_record(result, scenario.name, cost=cost)
-    out.traces.extend(records.trace_rows(record, result.trace))
-    if (method, seed) not in out.results and seed == s.seeds[0]:
-        out.results[(method, seed)] = result
-    return record
-
-
-def add_drives(out: JobOutput, folder: Path) -> Path | None:
-    """Drive every run's plan in the kinematic simulation; drive metrics go into the records."""
+def add_drives(recs: Sequence[dict[str, Any]], scenarios: dict[str, Any], folder: Path) -> Path | None:
+    """Drive every run's plan in the kinematic simulation, each on its own scenario; drive metrics go
+    into the records; returns the acceleration figure."""
     from compare import drive as drive_mod
+    from dnfomp_nlp.trajectory import Trajectory
 
-    drives = {}
-    for record in out.records:
+    drives: dict[str, list] = {}
+    for record in recs:
         if not record.get("trajectory"):
             continue
-        scenario = out.scenarios[record["scenario"]]
-        from dnfomp_nlp.trajectory import Trajectory
-
-        d, metrics = drive_mod.drive_run(scenario, Trajectory.from_dict(record["trajectory"]))
+        traj = Trajectory.from_dict(record["trajectory"])
+        d, metrics = drive_mod.drive_run(scenarios[record["scenario"]], traj)
         record["drive"] = metrics
         drives.setdefault(record["method"], []).append(d)
     if not drives:
@@ -295,22 +425,27 @@ def add_drives(out: JobOutput, folder: Path) -> Path | None:
     return drive_mod.plot_acceleration_distribution(drives, folder / "acceleration.png")
 
 
-def make_figures(job: Job, out: JobOutput, s: Settings, folder: Path) -> list[Path]:
-    """The figures of one job (drawn on the first seed's scenario for 'random')."""
-    if not out.scenarios:
+def make_figures(group: Group, recs: list[dict[str, Any]], traces: list[dict[str, Any]], fields: dict,
+                 s: Settings, folder: Path, scenarios: dict[str, Any],
+                 initials: dict[str, Any]) -> list[Path]:
+    """The figures of one group (drawn on the first seed's scenario for 'random')."""
+    from compare import figures
+
+    if not scenarios:
         return []
-    name = next(iter(out.scenarios))
-    scenario = out.scenarios[name]
-    mine = [r for r in out.records if r["scenario"] == name]
-    paths = [figures.plot_paths(scenario, mine, folder / "paths.png", initial=out.initials[name]),
+    name = next(iter(scenarios))
+    scenario = scenarios[name]
+    mine = [r for r in recs if r["scenario"] == name]
+    paths = [figures.plot_paths(scenario, mine, folder / "paths.png", initial=initials.get(name)),
              figures.plot_speeds(scenario, mine, folder / "speeds.png")]
-    if out.traces:
-        paths.append(figures.plot_convergence(out.traces, folder / "convergence.png", s.methods))
+    if traces:
+        paths.append(figures.plot_convergence(traces, folder / "convergence.png", s.methods))
     for method in s.methods:
-        result = out.results.get((method, s.seeds[0]))
-        if result is not None and result.field is not None and result.scenario == name:
-            record = next(r for r in mine if r["method"] == method and r["seed"] == s.seeds[0])
-            paths.append(figures.plot_field_slice(scenario, record, result.field, folder / "field_slice.png"))
+        blob = fields.get(method)
+        record = next((r for r in mine if r["method"] == method and r["seed"] == s.seeds[0]), None)
+        if blob is not None and record is not None:
+            paths.append(figures.plot_field_slice(scenario, record, sweep.field_from_bytes(blob),
+                                                  folder / "field_slice.png"))
             break
     if s.animate:
         frames = 40 if s.quick else 80
@@ -318,8 +453,8 @@ def make_figures(job: Job, out: JobOutput, s: Settings, folder: Path) -> list[Pa
     return paths
 
 
-def footer(job: Job, out: JobOutput, s: Settings) -> list[str]:
-    astar = ", ".join(f"{v:.2f} s" for v in out.astar_seconds.values())
+def footer(group: Group, s: Settings, astar_seconds: dict[str, float]) -> list[str]:
+    astar = ", ".join(f"{v:.2f} s" for v in astar_seconds.values())
     lines = [
         "time: the method's own time (field training + build + solve + verification), without the shared "
         f"A* start ({astar});",
@@ -329,67 +464,134 @@ def footer(job: Job, out: JobOutput, s: Settings) -> list[str]:
         "residuals: max over poses; cost: trajectory_cost of the final trajectory (same for every method).",
     ]
     lines += [f"{m}: {METHODS[m].description}" for m in s.methods]
-    if not job.shared:
+    if not group.shared:
         lines.append("random: each seed plans on its own random_city(seed) map.")
+    if s.jobs > 1 or s.dask:
+        where = f"Dask cluster {s.dask}" if s.dask else f"{s.jobs} worker processes"
+        lines.append(f"runs shared the machine ({where}; jobs_on_host in the records): times are "
+                     "under that load" + ("" if not s.time_limits else ", and so are the wall-clock budgets"))
     if s.quick:
         applied = {m: o for m, o in s.options.items() if o}
         lines.append(f"--quick: {s.n_poses} poses, options {applied}")
     return lines
 
 
-def run(args: argparse.Namespace, argv: Sequence[str], s: Settings, jobs: Sequence[tuple[Job, Path]]) -> int:
-    """Run the jobs, write records, table and figures into each job's folder; the exit status."""
-    torch.set_num_threads(args.threads)
+def _resumed(entry: dict[str, Any], index: int) -> sweep.Outcome:
+    record = {k: v for k, v in entry.items() if k != "trace"}
+    return sweep.Outcome(index, record, list(entry.get("trace") or []))
+
+
+def run(args: argparse.Namespace, argv: Sequence[str], s: Settings, groups: Sequence[Group],
+        folders: Sequence[Path], sweep_plan: Plan, client=None) -> int:
+    """Run the sweep, then write records, table and figures into each group's folder; the exit status."""
+    from dnfomp_nlp.planning import make_config
+    from field.threads import set_torch_threads
+
+    set_torch_threads(s.threads)
+    folder_of = {g.label: f for g, f in zip(groups, folders, strict=True)}
+    journals = {label: records.Journal(folder / records.JOURNAL) for label, folder in folder_of.items()}
+    done: dict[int, sweep.Outcome] = {}
+    todo = []
+    for label, folder in folder_of.items():
+        kept = prepare_folder(folder, s.resume)
+        for spec in (sp for sp in sweep_plan.specs if sp.label == label):
+            if spec.key in kept:
+                done[spec.index] = _resumed(kept[spec.key], spec.index)
+            else:
+                todo.append(spec)
+    if s.resume:
+        print(f"--resume: {len(done)} of {len(sweep_plan.specs)} runs already recorded, {len(todo)} to run")
+    if (s.jobs > 1 or s.dask) and s.time_limits:
+        print("note: under the load of parallel runs a wall-clock budget can end a run earlier than it "
+              "would alone; --no-time-limits makes the results independent of the load", file=sys.stderr)
+    outcomes, interrupted = execute_sweep(todo, s, journals, client)
+    outcomes.update(done)
+
     any_ok = False
-    for job, folder in jobs:
-        out = run_job(job, s)
-        drive_png = add_drives(out, folder) if s.drive else None
+    for group in groups:
+        folder = folder_of[group.label]
+        specs = [sp for sp in sweep_plan.specs if sp.label == group.label]
+        mine = [outcomes[sp.index] for sp in specs if sp.index in outcomes]
+        recs = sweep_plan.failed[group.label] + [o.record for o in mine]
+        planned = len(specs) + len(sweep_plan.failed[group.label])
+        complete = not interrupted and len(recs) == planned
+        traces = [row for o in mine for row in records.trace_rows(o.record, o.trace)]
+        scenarios = sweep_plan.scenarios[group.label]
+        drive_png = add_drives(recs, scenarios, folder) if s.drive and complete else None
         experiment = records.experiment_record(
             seeds=s.seeds,
             configs={m: dataclasses.asdict(make_config(m, s.options[m])) for m in s.methods},
-            settings={"scenario": args.scenario, "job": job.label, "methods": s.methods, "n_poses": s.n_poses,
-                      "options": s.options, "quick": s.quick, "astar_seconds": out.astar_seconds,
+            settings={"scenario": args.scenario, "job": group.label, "methods": s.methods,
+                      "n_poses": s.n_poses, "options": s.options, "quick": s.quick,
+                      "time_limits": s.time_limits,
+                      "astar_seconds": sweep_plan.astar_seconds[group.label],
+                      "sweep": {"jobs": s.jobs, "dask": s.dask, "threads": s.threads, "resumed": s.resume},
                       "method_descriptions": {m: METHODS[m].description for m in s.methods}},
             argv=argv,
         )
-        written = records.write_all(folder, {k: v.to_dict() for k, v in out.scenarios.items()}, out.records,
-                                    out.traces, experiment)
-        rows = [records.flat_row(r) for r in out.records]
-        text = tables.full_report(rows, f"Scenario '{job.label}'", footer(job, out, s), s.methods)
-        (folder / "table.txt").write_text(text + "\n")
+        written = records.write_all(folder, {k: v.to_dict() for k, v in scenarios.items()}, recs, traces,
+                                    experiment, planned=planned, complete=complete)
+        rows = [records.flat_row(r) for r in recs]
+        title = f"Scenario '{group.label}'"
+        if not complete:
+            title += f" -- INTERRUPTED: {sum(r['finished'] for r in recs)} of {planned} runs finished"
+        notes = footer(group, s, sweep_plan.astar_seconds[group.label])
+        text = tables.full_report(rows, title, notes, s.methods)
+        table = records.write_text(folder / "table.txt", text + "\n")
         print(text)
-        pngs = make_figures(job, out, s, folder)
-        if drive_png is not None:
-            pngs.append(drive_png)
-        print(f"\nwrote {', '.join(p.name for p in [*written.values(), folder / 'table.txt', *pngs])} "
-              f"to {folder}/")
-        any_ok = any_ok or any(r["status"] != records.ERROR_STATUS for r in out.records)
+        pngs = []
+        if complete:
+            fields = {}
+            for o in mine:
+                if o.field_blob is not None and o.record["seed"] == s.seeds[0]:
+                    fields.setdefault(o.record["method"], o.field_blob)
+            pngs = make_figures(group, recs, traces, fields, s, folder, scenarios,
+                                sweep_plan.initials[group.label])
+            if drive_png is not None:
+                pngs.append(drive_png)
+        print(f"\nwrote {', '.join(p.name for p in [*written.values(), table, *pngs])} to {folder}/")
+        any_ok = any_ok or any(r["status"] not in (records.ERROR_STATUS, records.INTERRUPTED_STATUS)
+                               for r in recs)
+    if interrupted:
+        print(f"{PROG}: interrupted; the finished runs are recorded (--resume runs the others)",
+              file=sys.stderr)
+        return 130
     if not any_ok:
         print("error: every run raised (see the messages above)", file=sys.stderr)
         return 1
     return 0
 
 
-def _folder(out: Path | None, job: Job, n_jobs: int) -> Path:
-    if out is None:
-        return Path("results") / job.label
-    return out / job.label if n_jobs > 1 else out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """CLI entry point; returns the exit status (0 ok, 1 every run raised, 2 bad input)."""
+    """CLI entry point; returns the exit status (0 ok, 1 every run raised, 2 bad input, 130 Ctrl-C)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    register_peers()
     args = build_parser().parse_args(argv)
-    try:  # bad input is the user's to fix: one line, exit status 2; anything later is a bug and shows
+    client = None
+    try:  # bad input is the user's to fix: one line, exit status 2, before anything is computed
         s = resolve_settings(args)
-        jobs = jobs_for(args.scenario)
-        folders = [_folder(args.out, job, len(jobs)) for job in jobs]
+        groups = groups_for(args.scenario)
+        folders = [_folder(args.out, group, len(groups)) for group in groups]
         for folder in folders:
-            folder.mkdir(parents=True, exist_ok=True)
-    except (ValueError, OSError) as err:
-        print(f"python -m compare.run: error: {_one_line(err)}", file=sys.stderr)
+            check_writable(folder)
+        sweep_plan = plan_sweep(groups, s)
+        if s.dask:
+            client = sweep.connect(s.dask)
+    except (ValueError, TypeError, OSError, MemoryError) as err:
+        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    return run(args, argv, s, list(zip(jobs, folders, strict=True)))
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted before any run", file=sys.stderr)
+        return 130
+    try:
+        return run(args, argv, s, groups, folders, sweep_plan, client)
+    except KeyboardInterrupt:  # while writing the final files (each is written whole or not at all)
+        print(f"{PROG}: interrupted while writing the outputs; runs.jsonl holds every finished run",
+              file=sys.stderr)
+        return 130
+    finally:
+        if client is not None:
+            client.close()
 
 
 def _one_line(err: BaseException) -> str:

@@ -37,8 +37,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from compare import figures, records, tables  # noqa: E402
+from compare.peers import register_peers  # noqa: E402
 from compare.run import parse_methods, parse_seeds  # noqa: E402
 from dnfomp_nlp.astar import astar_trajectory  # noqa: E402
+from dnfomp_nlp.config import resolves  # noqa: E402
 from dnfomp_nlp.planning import make_config, plan, problem_from_scenario  # noqa: E402
 from dnfomp_nlp.registry import METHODS  # noqa: E402
 from dnfomp_nlp.scenario import Scenario, load_scenario  # noqa: E402
@@ -114,7 +116,7 @@ def check_weighted(method: str) -> None:
     config = METHODS[method].config_cls()
     if not hasattr(config, "weights"):
         raise ValueError(f"method {method!r} has no loss weights to vary")
-    if getattr(config, "dynamic", True) is False:
+    if getattr(getattr(config, "solver", None), "dynamic", True) is False:
         raise ValueError(f"method {method!r} is static: it has no velocity or time term, so the ratio "
                          "w_time / w_vel does not affect it")
 
@@ -145,9 +147,8 @@ def resolve_settings(args: argparse.Namespace) -> Settings:
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(default_seeds))
     options: dict[str, dict[str, Any]] = {}
     for m in methods:
-        names = {f.name for f in dataclasses.fields(METHODS[m].config_cls)}
         quick = QUICK_OPTIONS.get(m, {}) if args.quick else {}
-        options[m] = {k: v for k, v in quick.items() if k in names}
+        options[m] = {k: v for k, v in quick.items() if resolves(METHODS[m].config_cls(), k)}
         make_config(m, options[m])  # invalid options fail here
     scenario = load_scenario(args.scenario)
     label = args.scenario if args.scenario in SCENARIOS else Path(args.scenario).stem
@@ -330,17 +331,18 @@ def plot_sensitivity(rows: Sequence[dict[str, Any]], path: Path, methods: Sequen
     handles += [plt.Line2D([], [], ls="none", label=f"note: {n}") for n in notes]
     fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=9, frameon=False)
     fig.suptitle(title, fontsize=12)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    try:
+        with records.atomic_path(path) as tmp:  # an interrupted save leaves no truncated image
+            fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return Path(path)
 
 
 def figure_notes(s: Settings) -> list[str]:
     """Caption lines: which methods re-sample their poses evenly (so their CVs are 0 by construction)."""
     even = [m for m in s.methods
-            if getattr(make_config(m, s.options[m]), "reparam_mode", None) == "arclength"]
+            if getattr(make_config(m, s.options[m]).solver, "reparam_mode", None) == "arclength"]
     if not even:
         return []
     return [f"{', '.join(even)}: re-samples the trajectory at uniform times and uniform arc length every "
@@ -358,20 +360,16 @@ def write_outputs(folder: Path, s: Settings, recs: list[dict[str, Any]], experim
     return [
         records.write_csv(folder / "sensitivity.csv", rows, csv_columns(rows)),
         records.write_json(folder / "sensitivity.json", doc),
-        _write_text(folder / "table.txt", text + "\n"),
+        records.write_text(folder / "table.txt", text + "\n"),
         plot_sensitivity(rows, folder / "sensitivity.png", s.methods, title, figure_notes(s)),
     ]
-
-
-def _write_text(path: Path, text: str) -> Path:
-    path.write_text(text)
-    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point; the exit status (0 ok, 1 every run raised, 2 bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(1)
+    register_peers()
     args = build_parser().parse_args(argv)
     try:
         s = resolve_settings(args)

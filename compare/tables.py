@@ -1,8 +1,8 @@
 """Tables in the shape of the paper's Table III, from flat run rows (``records.flat_row``).
 
 Each cell is the median over seeds with the range ``[min, max]`` when the seeds differ. Runs that
-raised carry NaN and drop out of the medians; the counts (collision-free, converged) are over every
-seed, failed ones included, so nothing disappears silently.
+raised or were interrupted carry NaN and drop out of the medians; the counts (collision-free,
+converged) are over every seed, failed ones included, so nothing disappears silently.
 """
 
 from __future__ import annotations
@@ -129,9 +129,9 @@ def method_table(rows: Sequence[Row], columns: Sequence[Column | CountColumn],
     return render(["method", *(c.header for c in columns)], body)
 
 
-def failures(rows: Sequence[Row]) -> list[str]:
-    """One line per run that raised: ``method seed k: message``."""
-    return [f"{r['method']} seed {r['seed']}: {r.get('message', '')}" for r in rows if r["status"] == "error"]
+def failures(rows: Sequence[Row], status: str = "error") -> list[str]:
+    """One line per run with ``status`` (default: those that raised): ``method seed k: message``."""
+    return [f"{r['method']} seed {r['seed']}: {r.get('message', '')}" for r in rows if r["status"] == status]
 
 
 def full_report(rows: Sequence[Row], title: str, footer: Sequence[str] = (),
@@ -151,4 +151,8 @@ def full_report(rows: Sequence[Row], title: str, footer: Sequence[str] = (),
     failed = failures(rows)
     if failed:
         parts += ["", "runs that raised (recorded with status 'error'):", *("  " + f for f in failed)]
+    stopped = failures(rows, "interrupted")
+    if stopped:
+        parts += ["", "runs stopped by Ctrl-C (status 'interrupted', not finished):",
+                  *("  " + f for f in stopped)]
     return "\n".join(parts)

@@ -7,26 +7,41 @@ The public face of the project::
     result.success, result.collision_free, result.timings, result.metrics
 
 Methods (``dnfomp_nlp.METHODS``): ``ipopt`` and ``sqp_osqp`` (the NLP), ``adam`` (the paper's
-optimiser, DNFOMP), ``nfomp`` (its static baseline), ``replan`` (continuous replanning), and ``ompl``
-when the optional peer is installed and ``compare.peers_ompl`` imported.
+optimiser, DNFOMP), ``nfomp`` (its static baseline), ``replan`` (continuous replanning); the optional
+peers (``ompl``, ...) after ``compare.peers.register_peers()``.
+
+The names below load on first use, so ``import dnfomp_nlp`` imports neither torch nor CasADi.
+torch runs on one thread (set when torch loads); ``DNFOMP_TORCH_THREADS=N`` in the environment
+changes that (see ``field.threads``).
 """
 
-from dnfomp_nlp.astar import astar_trajectory
-from dnfomp_nlp.geometry import CollisionReport, check_trajectory, collision_mask
-from dnfomp_nlp.metrics import path_metrics
-from dnfomp_nlp.planning import PlanResult, plan
-from dnfomp_nlp.registry import METHODS
-from dnfomp_nlp.scenario import (
-    EgoSpec,
-    MovingObstacle,
-    Scenario,
-    StartGoalPose,
-    load_scenario,
-    problem_from_scenario,
-    save_scenario,
-)
-from dnfomp_nlp.scenarios import SCENARIOS, random_city
-from dnfomp_nlp.trajectory import Trajectory
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from field.threads import apply_default_threads
+
+#: public name -> the submodule that defines it
+_LAZY = {
+    "astar_trajectory": "dnfomp_nlp.astar",
+    "CollisionReport": "dnfomp_nlp.geometry",
+    "check_trajectory": "dnfomp_nlp.geometry",
+    "collision_mask": "dnfomp_nlp.geometry",
+    "path_metrics": "dnfomp_nlp.metrics",
+    "PlanResult": "dnfomp_nlp.planning",
+    "plan": "dnfomp_nlp.planning",
+    "EgoSpec": "dnfomp_nlp.scenario",
+    "MovingObstacle": "dnfomp_nlp.scenario",
+    "Scenario": "dnfomp_nlp.scenario",
+    "StartGoalPose": "dnfomp_nlp.scenario",
+    "load_scenario": "dnfomp_nlp.scenario",
+    "problem_from_scenario": "dnfomp_nlp.scenario",
+    "save_scenario": "dnfomp_nlp.scenario",
+    "SCENARIOS": "dnfomp_nlp.scenarios",
+    "random_city": "dnfomp_nlp.scenarios",
+    "Trajectory": "dnfomp_nlp.trajectory",
+}
 
 __all__ = [
     "METHODS",
@@ -48,3 +63,23 @@ __all__ = [
     "random_city",
     "save_scenario",
 ]
+
+apply_default_threads()
+
+
+def __getattr__(name: str) -> Any:
+    if name == "METHODS":
+        # the registry fills as the planners import: load them (through planning) before handing it out
+        importlib.import_module("dnfomp_nlp.planning")
+        module = "dnfomp_nlp.registry"
+    else:
+        module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dnfomp_nlp' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY, "METHODS"})

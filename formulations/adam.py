@@ -37,6 +37,7 @@ import torch
 from tqdm import tqdm
 
 from formulations import objective, terms
+from formulations.interrupt import check as check_interrupt
 from formulations.ops import TORCH
 from formulations.precondition import preconditioner
 from formulations.problem import Problem, Weights, residuals, trajectory_cost
@@ -302,6 +303,7 @@ def solve(
     best: tuple[float, np.ndarray, int] | None = None
     show = config.progress and sys.stderr.isatty()
     for it in tqdm(range(config.iterations), disable=not show, desc="adam", leave=False):
+        check_interrupt()  # a request made from another thread, or a Ctrl-C swallowed by a callee
         current = state.poses()
         field_loss = float(trainer.online_step(current))
         tick = clock.add("field_training", tick)
@@ -349,6 +351,7 @@ def solve(
             tick = clock.add("collision_checks", tick)
         row["wall_s"] = time.perf_counter() - t_start
         trace.append(row)
+    check_interrupt()
 
     return _result(state, best, checks, trace, clock, problem, weights, config, time.perf_counter() - t_start)
 

@@ -36,6 +36,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from formulations import interrupt
 from formulations.result import SolveResult
 from formulations.status import Status
 
@@ -379,6 +380,8 @@ class QpWorkspace:
         self.solver.warm_start(x=x0, y=y0)
         res = osqp_solve(self.solver)
         out = QpResult(res.x, res.y, str(res.info.status), int(res.info.iter), False)
+        if _interrupted(out):
+            return out
         c = self.config
         polish_failed = c.osqp_polishing and res.info.status_polish != 1
         if polish_failed and not out.infeasible and c.osqp_eps_refine < c.osqp_eps_abs:
@@ -389,6 +392,7 @@ class QpWorkspace:
             self.solver.update_settings(eps_abs=c.osqp_eps_abs, eps_rel=c.osqp_eps_rel)
             iters = out.iters + int(res.info.iter)
             out = QpResult(res.x, res.y, str(res.info.status), iters, True)
+            _interrupted(out)
         return out
 
     def solve(self, hess_nz: np.ndarray, diag: float, jac_nz: np.ndarray, grad: np.ndarray, lower: np.ndarray,
@@ -413,6 +417,14 @@ class QpWorkspace:
         lo, hi = self._bounds(lower, upper)
         self.solver.update(l=lo, u=hi)
         return self._run(x0, y0)
+
+
+def _interrupted(qp: QpResult) -> bool:
+    """Pass on a Ctrl-C that OSQP caught during ``qp`` (its own SIGINT handler) to the SQP loop."""
+    if "interrupt" in qp.status:
+        interrupt.request()
+        return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -694,6 +706,13 @@ def solve(nlp: Any, z0: np.ndarray | None = None, config: SqpConfig = SqpConfig(
     iterations (QP linearisations); ``extra`` holds the KKT residuals at the returned point, the OSQP
     iteration total and how many steps came from the elastic QP.
     """
+    # Ctrl-C only sets a flag here: raised inside a CasADi callback (the field) it would become a
+    # RuntimeError; the loop checks the flag and the context raises KeyboardInterrupt on the way out
+    with interrupt.deferring():
+        return _solve(nlp, z0, config, warm)
+
+
+def _solve(nlp: Any, z0: np.ndarray | None, config: SqpConfig, warm: dict[str, Any] | None) -> SolveResult:
     t_start = time.perf_counter()
     warm = dict(warm or {})
     if z0 is None:
@@ -717,6 +736,7 @@ def solve(nlp: Any, z0: np.ndarray | None = None, config: SqpConfig = SqpConfig(
     qp_total, n_elastic, it = 0, 0, 0
     status, message = Status.MAX_ITERATIONS, f"no convergence in {config.max_iter} iterations"
     while True:
+        interrupt.check()  # a Ctrl-C seen by the flag, or caught by OSQP itself (its QP ends "interrupted")
         lin = _linearise(nlp, point, ng)
         kkt = kkt_residuals(lin.grad, lin.jac, lam[:ng], lam[ng:], point, b)
         if kkt_converged(kkt, config):

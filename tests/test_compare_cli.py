@@ -11,9 +11,11 @@ import matplotlib.image as mpimg
 import pytest
 
 from compare import records
+from compare.peers import register_peers
 from compare.run import main
 from dnfomp_nlp.registry import METHODS
 
+register_peers()
 # the fastest real methods: the Adam baseline (short), and the OMPL peer when its extra is installed
 METHODS_UNDER_TEST = ["adam", *(["ompl"] if "ompl" in METHODS else [])]
 
@@ -46,12 +48,18 @@ def test_quick_run_succeeds_and_prints_the_table(quick_run):
 def test_quick_run_writes_records_with_their_schema(quick_run):
     _, out = quick_run
     doc = json.loads((out / "results.json").read_text())
-    assert set(doc) == {"scenario", "scenarios", "runs"}
+    assert set(doc) == {"complete", "planned", "scenario", "scenarios", "runs"}
+    assert doc["complete"] is True and doc["planned"] == len(METHODS_UNDER_TEST)
+    journal = records.read_journal(out / "runs.jsonl")  # every run journaled as it finished
+    assert [(e["method"], e["seed"]) for e in journal] == [(m, 0) for m in METHODS_UNDER_TEST]
+    assert all(e["run_key"] and e["trace"] for e in journal if e["method"] == "adam")
     assert doc["scenario"]["name"] == "crossing" and doc["scenario"]["moving_obstacles"]
     assert [(r["method"], r["seed"]) for r in doc["runs"]] == [(m, 0) for m in METHODS_UNDER_TEST]
     for run in doc["runs"]:
         assert {"method", "seed", "status", "collision_free", "metrics", "residuals", "timings", "iterations",
-                "objective", "rounds", "message", "trajectory"} <= set(run)
+                "objective", "rounds", "message", "trajectory", "finished", "run_key", "host",
+                "jobs_on_host"} <= set(run)
+        assert run["finished"] is True and run["jobs_on_host"] == 1
         assert set(run["trajectory"]) == {"x", "y", "theta", "t"} and len(run["trajectory"]["x"]) == 30
     rows = records.read_csv(out / "runs.csv")
     assert len(rows) == len(METHODS_UNDER_TEST)
@@ -64,7 +72,7 @@ def test_quick_run_writes_records_with_their_schema(quick_run):
     exp = json.loads((out / "experiment.json").read_text())
     assert exp["seeds"] == [0] and set(exp["configs"]) == set(METHODS_UNDER_TEST)
     assert exp["versions"]["torch"] and exp["versions"]["casadi"] and "commit" in exp["git"]
-    assert exp["configs"]["adam"]["iterations"] == 150
+    assert exp["configs"]["adam"]["solver"]["iterations"] == 150  # --set adam.iterations: a unique leaf
 
 
 def test_quick_run_draws_the_figures(quick_run):
@@ -75,6 +83,7 @@ def test_quick_run_draws_the_figures(quick_run):
         assert img[..., :3].std() > 0.05, f"{name} looks blank"
     gif = out / "animation.gif"
     assert gif.stat().st_size > 20_000
+    assert not [p.name for p in out.iterdir() if ".tmp" in p.name]  # every file renamed into place
 
 
 def test_unknown_scenario_is_one_line_exit_2_without_traceback():

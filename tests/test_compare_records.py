@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from compare import records, tables
-from compare.run import Job, Settings, parse_seeds, run_job
+from compare.run import Group, Settings, parse_seeds, plan_sweep, prepare_folder
 from dnfomp_nlp.planning import plan
 from dnfomp_nlp.scenario import Scenario
 
@@ -28,9 +28,9 @@ def test_failed_run_flattens_to_a_full_row_of_nan():
     row = records.flat_row(rec)
     assert row["status"] == records.ERROR_STATUS and row["seed"] == 3 and row["method"] == "ipopt"
     assert row["message"] == "ValueError: no route"
-    assert row["converged"] == 0.0  # a run that raised did not converge
+    assert row["converged"] == 0.0 and row["finished"] == 1.0  # it raised: finished, not converged
     for key in records.run_columns([row]):
-        if key not in ("scenario", "method", "seed", "status", "message", "converged"):
+        if key not in ("scenario", "method", "seed", "status", "message", "converged", "finished"):
             assert math.isnan(row[key]), key
     assert {f"metrics.{k}" for k in records.METRIC_KEYS} <= set(row)
     assert {f"timings.{k}" for k in records.TIMING_KEYS} <= set(row)
@@ -112,12 +112,76 @@ def _walled_scenario() -> Scenario:
     })
 
 
-def test_a_seed_that_cannot_start_is_recorded_as_failed_for_every_method():
+def _settings(**kw) -> Settings:
+    return Settings(methods=["adam", "ipopt"], seeds=[0, 1], n_poses=20, options={"adam": {}, "ipopt": {}},
+                    **kw)
+
+
+def test_a_fixed_scenario_without_an_astar_start_is_bad_input_before_any_run():
     scenario = _walled_scenario()
-    settings = Settings(methods=["adam", "ipopt"], seeds=[0, 1], n_poses=20,
-                        options={"adam": {}, "ipopt": {}}, quick=True, animate=False, drive=False)
-    out = run_job(Job("walled", lambda _seed: scenario, shared=True), settings)
-    assert len(out.records) == 4  # (method, seed) pairs, none missing
-    assert all(r["status"] == records.ERROR_STATUS and r["message"] for r in out.records)
-    rows = [records.flat_row(r) for r in out.records]
+    with pytest.raises(ValueError, match="walled.*no A\\* start"):
+        plan_sweep([Group("walled", lambda _seed: scenario, shared=True)], _settings())
+
+
+def test_a_per_seed_map_that_cannot_start_is_recorded_as_failed_for_every_method():
+    scenario = _walled_scenario()
+    planned = plan_sweep([Group("random", lambda _seed: scenario, shared=False)], _settings())
+    assert planned.specs == []  # nothing to run
+    failed = planned.failed["random"]
+    assert sorted((r["method"], r["seed"]) for r in failed) == [("adam", 0), ("adam", 1), ("ipopt", 0),
+                                                                 ("ipopt", 1)]
+    assert all(r["status"] == records.ERROR_STATUS and "A" in r["message"] for r in failed)
+    rows = [records.flat_row(r) for r in failed]
     assert all(math.isnan(r["metrics.length"]) for r in rows)
+
+
+def test_interrupted_record_is_flagged_not_finished():
+    rec = records.failed_record("crossing", "ipopt", 1, "interrupted (Ctrl-C) after 0.4 s",
+                                status=records.INTERRUPTED_STATUS)
+    assert rec["status"] == "interrupted" and rec["finished"] is False and rec["trajectory"] is None
+    assert records.flat_row(rec)["finished"] == 0.0
+    done = records.failed_record("crossing", "ipopt", 1, "RuntimeError: boom")
+    assert done["finished"] is True  # an error is a finished run
+    text = tables.full_report([records.flat_row(rec)], "t", methods=["ipopt"])
+    assert "ipopt seed 1: interrupted" in text
+
+
+def test_atomic_write_leaves_the_old_file_when_the_writer_fails(tmp_path):
+    target = records.write_json(tmp_path / "results.json", {"old": 1})
+    with pytest.raises(RuntimeError), records.atomic_path(target) as tmp:
+        tmp.write_text('{"new": ')  # half written
+        raise RuntimeError("interrupted while writing")
+    assert json.loads(target.read_text()) == {"old": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]  # no temporary file left
+    records.write_json(target, {"new": 2})
+    assert json.loads(target.read_text()) == {"new": 2}
+
+
+def test_journal_appends_and_skips_a_torn_last_line(tmp_path):
+    journal = records.Journal(tmp_path / "runs.jsonl")
+    journal.append({"method": "adam", "seed": 0, "x": math.nan})
+    journal.append({"method": "ipopt", "seed": 0})
+    with open(journal.path, "a") as fh:
+        fh.write('{"method": "sqp')  # a crash in the middle of a write
+    back = records.read_journal(journal.path)
+    assert [(e["method"], e["seed"]) for e in back] == [("adam", 0), ("ipopt", 0)]
+    assert back[0]["x"] is None  # strict JSON
+    assert records.read_journal(tmp_path / "missing.jsonl") == []
+
+
+def test_an_earlier_run_is_removed_when_a_new_one_starts(tmp_path):
+    for name in ("results.json", "runs.csv", "paths.png", "runs.jsonl"):
+        (tmp_path / name).write_text("old")
+    (tmp_path / "mine.txt").write_text("not ours")
+    assert prepare_folder(tmp_path, resume=False) == {}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt"]
+
+
+def test_resume_keeps_the_finished_runs_of_the_journal(tmp_path):
+    journal = records.Journal(tmp_path / "runs.jsonl")
+    journal.append({"run_key": "a", "status": "solved", "method": "adam", "seed": 0})
+    journal.append({"run_key": "b", "status": "interrupted", "method": "adam", "seed": 1})
+    (tmp_path / "results.json").write_text("{}")
+    kept = prepare_folder(tmp_path, resume=True)
+    assert set(kept) == {"a"}  # an interrupted run is run again
+    assert not (tmp_path / "results.json").exists() and (tmp_path / "runs.jsonl").exists()
