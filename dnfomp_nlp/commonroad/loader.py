@@ -84,6 +84,7 @@ START_MARGIN = 0.5  # m around a start footprint that reaches off the lanelets
 GOAL_SPACING = 1.0  # m between candidate goal points along goal lanelets
 GOAL_GRID = 9  # candidate goal points per side of a shape goal's bounding box
 MAX_CANDIDATES = 80  # candidate goal points evaluated at most (evenly thinned)
+COARSE_WIDTHS, REFINE = 6, 6  # box widths tried per candidate first; candidates then searched fully
 OBSTACLE_END = ("hold", "vanish")
 
 
@@ -356,19 +357,26 @@ def _footprint_free(x: float, y: float, theta: float, ego: EgoSpec, road, static
     return not any(fp.intersects(s) for s in statics)
 
 
-def _best_goal(area, candidates, orient, fallback_heading, ego, road, statics, max_half_length=math.inf):
-    """The candidate with the largest goal box whose footprint is free (else the largest box)."""
-    best = None
+def _best_goal(area, candidates, orient, fallback_heading, ego, road, statics):
+    """The candidate with the largest goal box whose footprint is free (else the largest box).
+
+    Coarse to fine: every candidate with ``COARSE_WIDTHS`` box widths, then the ``REFINE`` best
+    with the full search."""
+    scored = []
     for x, y, lane_h in candidates:
         theta, tol = _heading_rule(lane_h, orient, fallback_heading)
-        hl, hw = largest_box(area, x, y, theta, margin=BOX_MARGIN)
-        hl = min(hl, max_half_length)
         free = _footprint_free(x, y, theta, ego, road, statics)
+        hl, hw = largest_box(area, x, y, theta, margin=BOX_MARGIN, n_widths=COARSE_WIDTHS)
+        scored.append(((free, hl * hw, hw), (x, y, theta, tol)))
+    if not scored:
+        raise ValueError("no point of the goal position set was found inside it (degenerate goal shape)")
+    scored.sort(key=lambda s: s[0], reverse=True)
+    best = None
+    for (free, _, _), (x, y, theta, tol) in scored[:REFINE]:
+        hl, hw = largest_box(area, x, y, theta, margin=BOX_MARGIN)
         key = (free, hl * hw, hw)
         if best is None or key > best[0]:
             best = (key, (x, y, theta, hl, hw, tol))
-    if best is None:
-        raise ValueError("no point of the goal position set was found inside it (degenerate goal shape)")
     return best[1]
 
 

@@ -407,6 +407,21 @@ def _file_safe(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
 
 
+def peer_states(result) -> list | None:
+    """The CommonRoad KS states a peer planner returned itself (``result.extra["commonroad_states"]``,
+    e.g. the reactive planner's executed states shifted to the vehicle centre), or None."""
+    states = (getattr(result, "extra", None) or {}).get("commonroad_states")
+    return list(states) if states else None
+
+
+def states_centres(states: list, dt: float) -> Trajectory:
+    """Footprint centres (t = 0 at the first state, ``dt`` s per step) of commonroad-io KS states."""
+    k = np.array([s.time_step for s in states], dtype=float)
+    xy = np.array([np.asarray(s.position, dtype=float) for s in states])
+    theta = wrap_angle(np.array([float(s.orientation) for s in states]))
+    return Trajectory(xy[:, 0], xy[:, 1], theta, (k - k[0]) * dt)
+
+
 def write_solution(
     result,
     scenario_path,
@@ -417,6 +432,7 @@ def write_solution(
     scenario=None,
     tag: str | None = None,
     computation_time: float | None = None,
+    states=None,
 ) -> Path:
     """Write a CommonRoad solution file (KS model) for a plan; returns its path.
 
@@ -425,9 +441,11 @@ def write_solution(
     first). vehicle_type: 1, 2 or 3. cost_function: a ``commonroad.common.solution.CostFunction``
     name. scenario: the converted Scenario, when the caller has it (else the file is converted
     again). tag: added to the file name (e.g. "ipopt_seed0") so several runs do not overwrite each
-    other. computation_time: s, recorded in the file. The file is written with commonroad-io's
-    ``CommonRoadSolutionWriter`` to ``out_dir/solution_<benchmark id>[_<tag>].xml``
-    (``:`` in the benchmark id replaced by ``_``).
+    other. computation_time: s, recorded in the file. states: what to write instead of converting
+    the plan: ``KSStates`` (from ``ks_states``) or a list of commonroad-io KS states; by default
+    the peer's own states when the result carries them (``peer_states``), else ``ks_states`` of
+    the plan. The file is written with commonroad-io's ``CommonRoadSolutionWriter`` to
+    ``out_dir/solution_<benchmark id>[_<tag>].xml`` (``:`` in the benchmark id replaced by ``_``).
     """
     from commonroad.common.solution import (
         CommonRoadSolutionWriter,
@@ -441,9 +459,6 @@ def write_solution(
 
     from dnfomp_nlp.commonroad.loader import _select_problem, load_commonroad, read_commonroad
 
-    trajectory = result if isinstance(result, Trajectory) else getattr(result, "trajectory", None)
-    if not isinstance(trajectory, Trajectory):
-        raise TypeError(f"result must be a PlanResult or a Trajectory, got {type(result).__name__}")
     if cost_function not in CostFunction.__members__:
         raise ValueError(
             f"cost_function must be one of {list(CostFunction.__members__)}, got {cost_function!r}"
@@ -454,16 +469,25 @@ def write_solution(
     out_dir.mkdir(parents=True, exist_ok=True)
     cr_scenario, problems = read_commonroad(scenario_path)
     problem, _ = _select_problem(problems, planning_problem_id, scenario_path)
-    if scenario is None:
-        scenario = load_commonroad(scenario_path, problem.planning_problem_id, vehicle_type=vehicle_type)
     k0 = int(problem.initial_state.time_step)
-    states, _ = ks_states(trajectory, scenario, vehicle_type, initial_time_step=k0, dt=float(cr_scenario.dt))
+    if states is None:
+        states = peer_states(result)
+    if states is None:
+        trajectory = result if isinstance(result, Trajectory) else getattr(result, "trajectory", None)
+        if not isinstance(trajectory, Trajectory):
+            raise TypeError(f"result must be a PlanResult or a Trajectory, got {type(result).__name__}")
+        if scenario is None:
+            scenario = load_commonroad(scenario_path, problem.planning_problem_id, vehicle_type=vehicle_type)
+        states, _ = ks_states(
+            trajectory, scenario, vehicle_type, initial_time_step=k0, dt=float(cr_scenario.dt)
+        )
+    cr_states = states.to_commonroad() if isinstance(states, KSStates) else list(states)
     pps = PlanningProblemSolution(
         planning_problem_id=problem.planning_problem_id,
         vehicle_model=VehicleModel.KS,
         vehicle_type=VehicleType[VEHICLE_TYPES[vehicle_type]],
         cost_function=CostFunction[cost_function],
-        trajectory=CrTrajectory(k0, states.to_commonroad()),
+        trajectory=CrTrajectory(int(cr_states[0].time_step), cr_states),
     )
     solution = Solution(cr_scenario.scenario_id, [pps], computation_time=computation_time)
     name = f"solution_{_file_safe(solution.benchmark_id)}" + (f"_{_file_safe(tag)}" if tag else "") + ".xml"
