@@ -78,6 +78,7 @@ class InitialPathConfig:
     switch_cost: float = 10.0
     shot_distance: float = 40.0
     lattice_cell: float = 2.0
+    plain_expansions: int = 3000
     lattice_penalty: float = 30.0
     max_expansions: int = 30000
     retry_margin: float = 0.3
@@ -99,7 +100,7 @@ class InitialPathConfig:
             raise ValueError(f"steering_levels must be a non-empty tuple of fractions in (0, 1], "
                              f"got {self.steering_levels!r}")
         object.__setattr__(self, "steering_levels", tuple(float(v) for v in levels))
-        for key in ("heading_bins", "max_expansions"):
+        for key in ("heading_bins", "max_expansions", "plain_expansions"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 8:
                 raise ValueError(f"{key} must be an integer >= 8, got {v!r}")
@@ -317,10 +318,48 @@ class _Clearance:
         return self.at(px, py).min(axis=1) - self.radius
 
 
-def _heuristic(clear: _Clearance, goal_xy, target_h: float = 1.0):
-    """Grid distance to the goal (m) on every ``stride``-th node with room for half the car's width.
+@dataclass(frozen=True)
+class _GridDistances:
+    """Grid distances (m) to the goal and from the start on every ``stride``-th distance-grid node
+    with room for half the car's width (inf where unreachable)."""
 
-    Returns (dist (nx', ny') with inf where unreachable, x0, y0, spacing)."""
+    to_goal: np.ndarray  # (nx, ny)
+    from_start: np.ndarray  # (nx, ny)
+    x0: float
+    y0: float
+    h: float
+
+    def _index(self, x: float, y: float):
+        i = int(round((x - self.x0) / self.h))
+        j = int(round((y - self.y0) / self.h))
+        if 0 <= i < self.to_goal.shape[0] and 0 <= j < self.to_goal.shape[1]:
+            return i, j
+        return None
+
+    def goal_distance(self, x: float, y: float) -> float:
+        ij = self._index(x, y)
+        return math.inf if ij is None else float(self.to_goal[ij])
+
+    def start_distance(self, x: float, y: float) -> float:
+        ij = self._index(x, y)
+        return math.inf if ij is None else float(self.from_start[ij])
+
+
+def _nearest_free_node(free: np.ndarray, i: int, j: int, what: str) -> tuple[int, int]:
+    i, j = min(max(i, 0), free.shape[0] - 1), min(max(j, 0), free.shape[1] - 1)
+    if free[i, j]:
+        return i, j
+    win = np.zeros_like(free)
+    win[max(0, i - 2):i + 3, max(0, j - 2):j + 3] = True
+    cand = np.argwhere(free & win)
+    if cand.size == 0:
+        raise ValueError(f"no initial path: the {what} has no room for the car on the distance grid")
+    k = int(np.argmin(np.hypot(cand[:, 0] - i, cand[:, 1] - j)))
+    return int(cand[k, 0]), int(cand[k, 1])
+
+
+def _grid_distances(clear: _Clearance, start_xy, goal_xy, target_h: float = 1.0) -> _GridDistances:
+    """One Dijkstra (scipy) from the goal and one from the start over ~1 m nodes."""
     from dnfomp_nlp.astar import _graph
 
     stride = max(1, int(round(target_h / clear.h)))
@@ -328,22 +367,16 @@ def _heuristic(clear: _Clearance, goal_xy, target_h: float = 1.0):
     hh = clear.h * stride
     # a centre with room for the car is within half a diagonal of a node with this much room
     free = sd >= clear.half_width - hh * math.sqrt(0.5)
-    gi = int(round((goal_xy[0] - clear.x0) / hh))
-    gj = int(round((goal_xy[1] - clear.y0) / hh))
-    gi, gj = min(max(gi, 0), sd.shape[0] - 1), min(max(gj, 0), sd.shape[1] - 1)
-    if not free[gi, gj]:
-        win = np.zeros_like(free)
-        win[max(0, gi - 2):gi + 3, max(0, gj - 2):gj + 3] = True
-        cand = np.argwhere(free & win)
-        if cand.size == 0:
-            raise ValueError("no initial path: the goal has no room for the car on the distance grid")
-        k = int(np.argmin(np.hypot(cand[:, 0] - gi, cand[:, 1] - gj)))
-        gi, gj = int(cand[k, 0]), int(cand[k, 1])
     graph, ids = _graph(free, hh)
-    dist_nodes = dijkstra(graph, directed=True, indices=int(ids[gi, gj]))
-    dist = np.full(free.shape, np.inf)
-    dist[free] = dist_nodes
-    return dist, clear.x0, clear.y0, hh
+    ends = []
+    for what, (x, y) in (("goal", goal_xy), ("start", start_xy)):
+        i, j = int(round((x - clear.x0) / hh)), int(round((y - clear.y0) / hh))
+        i, j = _nearest_free_node(free, i, j, what)
+        ends.append(int(ids[i, j]))
+    d_nodes = dijkstra(graph, directed=True, indices=ends)
+    d = np.full((2,) + free.shape, np.inf)
+    d[:, free] = d_nodes
+    return _GridDistances(d[0], d[1], clear.x0, clear.y0, hh)
 
 
 _LAT_DIRS = 8
@@ -381,7 +414,8 @@ def _lattice_heuristic(clear: _Clearance, goal, radius: float, cell: float) -> _
     pad = int(math.ceil(clear.offsets[-1] / clear.h)) + 1
     sdp = np.pad(sd, pad, constant_values=-1.0)
     need = clear.half_width - 0.25 * cell
-    free = np.zeros((nx, ny, _LAT_DIRS), dtype=bool)
+    # heading-major layout, state (k, i, j) -> (k * nx + i) * ny + j: every heading's plane is contiguous
+    free = np.zeros((_LAT_DIRS, nx, ny), dtype=bool)
     for k in range(_LAT_DIRS):
         th = k * math.pi / 4
         ok = np.ones((nx, ny), dtype=bool)
@@ -389,46 +423,45 @@ def _lattice_heuristic(clear: _Clearance, goal, radius: float, cell: float) -> _
             si = pad + int(round(off * math.cos(th) / clear.h))
             sj = pad + int(round(off * math.sin(th) / clear.h))
             ok &= sdp[si:si + stride * nx:stride, sj:sj + stride * ny:stride] >= need
-        free[:, :, k] = ok
+        free[k] = ok
     m = 4  # lattice padding (cells) for shifted views
-    freep = np.pad(free, ((m, m), (m, m), (0, 0)))
+    freep = np.pad(free, ((0, 0), (m, m), (m, m)))
 
     def shifted(di: int, dj: int, k: int) -> np.ndarray:
-        """free[i + di, j + dj, k] for every (i, j) (False off the lattice)."""
-        return freep[m + di:m + di + nx, m + dj:m + dj + ny, k]
+        """free[k, i + di, j + dj] for every (i, j) (False off the lattice)."""
+        return freep[k, m + di:m + di + nx, m + dj:m + dj + ny]
 
     n = nx * ny * _LAT_DIRS
-    idx = np.arange(n).reshape(nx, ny, _LAT_DIRS)
+    plane = np.arange(nx * ny).reshape(nx, ny)
     # incoming edges of every state: 3 per state (straight on, from a left turn, from a right turn)
-    preds = np.zeros((nx, ny, _LAT_DIRS, 3), dtype=np.int64)
-    costs = np.zeros((nx, ny, _LAT_DIRS, 3))  # 0 = no edge (dropped below)
+    preds = np.zeros((_LAT_DIRS, 3, nx, ny), dtype=np.int64)
+    costs = np.zeros((_LAT_DIRS, 3, nx, ny))  # 0 = no edge (dropped below)
     for k0 in range(_LAT_DIRS):
         th0 = k0 * math.pi / 4
         di, dj = _UNIT8[k0]
         moves = [(0, k0, di, dj, 0, 0, cell * math.hypot(di, dj))]
         for slot, turn in ((1, 1), (2, -1)):
-            th1 = th0 + turn * math.pi / 4
-            thm = th0 + turn * math.pi / 8
-            ex, ey = _arc_offset(th0, th1, turn * radius)
-            mx, my = _arc_offset(th0, thm, turn * radius)
+            ex, ey = _arc_offset(th0, th0 + turn * math.pi / 4, turn * radius)
+            mx, my = _arc_offset(th0, th0 + turn * math.pi / 8, turn * radius)
             moves.append((slot, (k0 + turn) % _LAT_DIRS, int(round(ex / cell)), int(round(ey / cell)),
                           int(round(mx / cell)), int(round(my / cell)), radius * math.pi / 4))
         for slot, k1, di, dj, mi, mj, cost in moves:
-            # (i, j, k1) is reached from (i - di, j - dj, k0) through the cell (i - di + mi, j - dj + mj)
-            ok = free[:, :, k1] & shifted(-di, -dj, k0)
+            # (k1, i, j) is reached from (k0, i - di, j - dj) through the cell (i - di + mi, j - dj + mj)
+            ok = free[k1] & shifted(-di, -dj, k0)
             if (mi, mj) != (0, 0):
                 ok &= shifted(mi - di, mj - dj, k0) | shifted(mi - di, mj - dj, k1)
-            preds[:, :, k1, slot] = np.where(ok, idx[:, :, k1] - (di * ny + dj) * _LAT_DIRS + (k0 - k1), 0)
-            costs[:, :, k1, slot] = np.where(ok, cost, 0.0)
-    graph = csr_matrix((costs.ravel(), preds.ravel(), np.arange(0, 3 * n + 1, 3)), shape=(n, n))
+            preds[k1, slot] = np.where(ok, plane + (k0 * nx * ny - di * ny - dj), 0)
+            costs[k1, slot] = np.where(ok, cost, 0.0)
+    graph = csr_matrix((costs.transpose(0, 2, 3, 1).ravel(), preds.transpose(0, 2, 3, 1).ravel(),
+                        np.arange(0, 3 * n + 1, 3)), shape=(n, n))
     graph.eliminate_zeros()  # a far weight instead would still be searched
     x0, y0 = float(clear.xs[0]), float(clear.ys[0])
     gi = int(np.clip(round((goal[0] - x0) / cell), 0, nx - 1))
     gj = int(np.clip(round((goal[1] - y0) / cell), 0, ny - 1))
     kf = (goal[2] % _TWO_PI) / (math.pi / 4)
     sources = sorted({int(math.floor(kf)) % _LAT_DIRS, int(math.ceil(kf)) % _LAT_DIRS})
-    d = dijkstra(graph, directed=True, indices=[int(idx[gi, gj, k]) for k in sources], min_only=True)
-    return _Lattice(d.reshape(nx, ny, _LAT_DIRS), x0, y0, float(cell))
+    d = dijkstra(graph, directed=True, indices=[(k * nx + gi) * ny + gj for k in sources], min_only=True)
+    return _Lattice(d.reshape(_LAT_DIRS, nx, ny).transpose(1, 2, 0).copy(), x0, y0, float(cell))
 
 
 # ----------------------------------------------------------------------------- the search
@@ -480,13 +513,14 @@ def _segments_clear(clear: _Clearance, pose, segments, need: float, chord: float
     return bool(np.all(clear.pose_clearance(poses) >= need + _sag(kappa, chord)))
 
 
-def _search(scenario, clear: _Clearance, heur, lattice: _Lattice | None, cfg: InitialPathConfig,
-            reverse: bool, margin: float, chord: float, stats: dict | None = None):
+def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice | None,
+            cfg: InitialPathConfig, reverse: bool, margin: float, chord: float, budget: int,
+            stats: dict | None = None):
     """Hybrid A* from the start to the goal pose: (start pose, segments) or raises _NoPath.
 
     Every sample keeps ``margin`` m beyond the disc cover plus the sag of an output chord of
     ``chord`` m on its arc (the verification interpolates straight between the output poses)."""
-    dist, hx0, hy0, hh = heur
+    dist, hx0, hy0, hh = grid.to_goal, grid.x0, grid.y0, grid.h
     hnx, hny = dist.shape
     kappa = cfg.curvature_factor * scenario.ego.max_curvature
     radius = 1.0 / kappa
@@ -563,7 +597,7 @@ def _search(scenario, clear: _Clearance, heur, lattice: _Lattice | None, cfg: In
             continue
         closed.add(k_node)
         expansions += 1
-        if expansions > cfg.max_expansions:
+        if expansions > budget:
             raise _NoPath("budget")
         # an analytic Dubins curve to the exact goal pose ends the search when it is clear; tried
         # when the search gets nearer the goal than at the last try, else every few expansions
@@ -715,7 +749,7 @@ def _sub_segments(segs, s0: float, s1: float) -> list:
 
 
 # ----------------------------------------------------------------------------- public entry point
-def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False,
+def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, strict: bool = True,
                        config: InitialPathConfig | None = None) -> Trajectory:
     """A statically collision-free start trajectory that respects the start and goal headings.
 
@@ -727,15 +761,19 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False,
 
     Returns a Trajectory of ``n_poses`` poses (x, y, theta of the footprint centre, t) uniform in arc
     length on the exact arcs, first and last pose exactly the start and goal, theta the exact path
-    heading, t = arc length / ``ego.desired_speed`` (s). Raises ValueError when the start or goal
+    heading, t = cumulative chord length between the poses / ``ego.desired_speed`` (s), so every
+    segment is driven at exactly the desired speed (as ``astar_trajectory``; for a time profile
+    from a recorded start speed see :func:`time_profile`). Raises ValueError when the start or goal
     collides, when the free space does not connect them, when no forward (or, with ``reverse``,
-    any) path within the curvature limit is found, or when ``n_poses`` is too small for the
-    chords between poses to stay clear.
+    any) path within the curvature limit is found, or (``strict``, the default) when ``n_poses``
+    is too small for the straight chords between the poses to stay clear where the path turns
+    near the map; ``strict=False`` returns that path anyway (its poses are clear).
     """
     if isinstance(n_poses, bool) or not isinstance(n_poses, (int, np.integer)) or n_poses < 2:
         raise ValueError(f"n_poses must be an integer >= 2, got {n_poses!r}")
-    if not isinstance(reverse, bool):
-        raise ValueError(f"reverse must be True or False, got {reverse!r}")
+    for key, flag in (("reverse", reverse), ("strict", strict)):
+        if not isinstance(flag, bool):
+            raise ValueError(f"{key} must be True or False, got {flag!r}")
     cfg = InitialPathConfig() if config is None else config
     if not isinstance(cfg, InitialPathConfig):
         raise ValueError(f"config must be an InitialPathConfig, got {type(cfg).__name__}")
@@ -750,40 +788,80 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False,
     if math.hypot(gl.x - st.x, gl.y - st.y) < 1e-6 and abs(wrap_angle(gl.theta - st.theta)) < 1e-9:
         raise ValueError("no initial path: start and goal poses coincide; nothing to plan")
     clear = _Clearance(scenario, cfg.disc_overhang)
-    heur = _heuristic(clear, (gl.x, gl.y))
+    grid = _grid_distances(clear, (st.x, st.y), (gl.x, gl.y))
     kappa = cfg.curvature_factor * scenario.ego.max_curvature
-    lattice = (_lattice_heuristic(clear, (gl.x, gl.y, gl.theta), 1.0 / kappa, cfg.lattice_cell)
-               if cfg.lattice_cell > 0 else None)
-    dist, hx0, hy0, hh = heur
-    i0 = min(max(int(round((st.x - hx0) / hh)), 0), dist.shape[0] - 1)
-    j0 = min(max(int(round((st.y - hy0) / hh)), 0), dist.shape[1] - 1)
+    h_start = grid.goal_distance(st.x, st.y)
+    if h_start == math.inf:
+        raise ValueError(_no_path_message(scenario, "disconnected", reverse, kappa, cfg))
+    # the position-only grid guides the search well while the start heading points down the grid
+    # route and the goal heading along the way the route arrives; otherwise (and when a search on
+    # it runs long) the heading-aware lattice is built and the search starts again on it
+    lattice = None
+    plain_budget = cfg.max_expansions
+    if cfg.lattice_cell > 0:
+        if _headings_agree(grid, scenario, probe=6.0):
+            plain_budget = min(cfg.max_expansions, cfg.plain_expansions)
+        else:
+            lattice = _lattice_heuristic(clear, (gl.x, gl.y, gl.theta), 1.0 / kappa, cfg.lattice_cell)
     n = int(n_poses)
-    # the output's pose spacing, first from the grid distance, then from the path found
-    chord = 1.1 * float(dist[i0, j0]) / (n - 1) if math.isfinite(dist[i0, j0]) else 0.0
+    # the output's pose spacing, first from the grid distance (but at most a primitive: wider
+    # spacings are handled after the search, where the real one is known), then from the path
+    chord = min(1.1 * h_start / (n - 1), cfg.step)
     first = None
-    for attempt, margin in enumerate((cfg.margin, cfg.margin + cfg.retry_margin)):
+    loose = None  # the first path found, for strict=False
+    attempt = 0
+    margins = (cfg.margin, cfg.margin, cfg.margin + cfg.retry_margin)
+    while attempt < len(margins):
+        margin = margins[attempt]
+        budget = plain_budget if lattice is None else cfg.max_expansions
+        if attempt > 0:  # a rerun for wide pose spacing: a path exists, do not search for long
+            budget = min(budget, cfg.plain_expansions)
         try:
-            start, segs = _search(scenario, clear, heur, lattice, cfg, reverse, margin, chord)
+            start, segs = _search(scenario, clear, grid, lattice, cfg, reverse, margin, chord, budget)
         except _NoPath as why:
-            if attempt == 0 or str(why) == "disconnected":
+            if lattice is None and cfg.lattice_cell > 0 and str(why) == "budget":
+                lattice = _lattice_heuristic(clear, (gl.x, gl.y, gl.theta), 1.0 / kappa, cfg.lattice_cell)
+                continue
+            if attempt == 0:
                 raise ValueError(_no_path_message(scenario, str(why), reverse, kappa, cfg)) from None
-            break
+            attempt += 1
+            continue
+        # the real pose spacing is known now; the shortcut keeps the chords' sag clear with it
+        chord = max(chord, sum(seg[2] for seg in segs) / (n - 1))
+        candidates = [segs]
         if cfg.shortcut:
-            segs = _shortcut(clear, start, segs, 1.0 / kappa, margin, chord)
-        traj = _to_trajectory(scenario, start, segs, n)
-        # the verdict of check_trajectory(include_moving=False): the same dense poses, without
-        # the clearance distances it also reports
-        dense = traj.densified(max_ds=0.25, max_dt=0.05).poses
-        hit = collision_mask(scenario, dense, include_moving=False)
-        if not hit.any():
-            return traj
-        first = dense[int(np.argmax(hit))]
-        chord = max(chord, 1.05 * traj.length / (n - 1))
+            candidates.insert(0, _shortcut(clear, start, segs, 1.0 / kappa, margin, chord))
+        for cand in candidates:
+            traj = _to_trajectory(scenario, start, cand, n)
+            # the verdict of check_trajectory(include_moving=False): the same dense poses, without
+            # the clearance distances it also reports
+            dense = traj.densified(max_ds=0.25, max_dt=0.05).poses
+            hit = collision_mask(scenario, dense, include_moving=False)
+            if not hit.any():
+                return traj
+            first = dense[int(np.argmax(hit))]
+            loose = traj if loose is None else loose
+        chord *= 1.05
+        attempt += 1
+    if not strict and loose is not None:
+        return loose
     where = f" (first at x = {first[0]:.1f}, y = {first[1]:.1f})" if first is not None else ""
     raise ValueError(
         f"no initial path with {n_poses} poses in scenario {scenario.name!r}: the path found is clear, but "
-        f"the straight chords between its poses collide{where}; use more poses"
+        f"the straight chords between its poses collide{where}; use more poses (or strict=False)"
     )
+
+
+def _headings_agree(grid: _GridDistances, scenario, probe: float) -> bool:
+    """Does driving ``probe`` m along the start heading bring the car nearer the goal, and does the
+    goal heading point away from the start (arriving along it comes from nearer the start)?
+    Distances on the position grid, m."""
+    st, gl = scenario.start, scenario.goal
+    h0 = grid.goal_distance(st.x, st.y)
+    h1 = grid.goal_distance(st.x + probe * math.cos(st.theta), st.y + probe * math.sin(st.theta))
+    g0 = grid.start_distance(gl.x, gl.y)
+    g1 = grid.start_distance(gl.x - probe * math.cos(gl.theta), gl.y - probe * math.sin(gl.theta))
+    return h1 < h0 - 0.5 * probe and g1 < g0 - 0.5 * probe
 
 
 def _no_path_message(scenario, why: str, reverse: bool, kappa: float, cfg: InitialPathConfig) -> str:
@@ -808,4 +886,7 @@ def _to_trajectory(scenario, start, segs, n: int) -> Trajectory:
     p[0] = start
     # the last heading on the branch of the path's own heading, so theta stays continuous
     p[-1] = (gl.x, gl.y, p[-1, 2] + wrap_angle(gl.theta - p[-1, 2]))
-    return Trajectory(p[:, 0], p[:, 1], p[:, 2], s / scenario.ego.desired_speed)
+    # times from the chords between the poses, as astar_trajectory: each segment is driven at
+    # exactly the desired speed as the optimiser measures it
+    chords = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(p[:, 0]), np.diff(p[:, 1])))])
+    return Trajectory(p[:, 0], p[:, 1], p[:, 2], chords / scenario.ego.desired_speed)

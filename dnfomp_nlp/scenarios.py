@@ -156,9 +156,10 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
 
 # ----------------------------------------------------------------------------- random cities
 #: the path's direction within the first / last ``_AGREE_SPAN`` m may differ from the start / goal
-#: heading by at most ``_AGREE_ANGLE`` (a turn at an intersection, not a U-turn in place)
+#: heading by at most ``_AGREE_ANGLE``: a turn at an intersection (about 90 degrees), never a
+#: turn back (a U-turn in place reads about 180)
 _AGREE_SPAN = 20.0  # m
-_AGREE_ANGLE = math.radians(75.0)
+_AGREE_ANGLE = math.radians(100.0)
 #: keep start and goal this far (m, along the road) from the edge of a crossing road
 _CLEAR_OF_CROSSING = 8.0
 _SPEED_FACTORS = (0.6, 0.75, 1.3)
@@ -350,7 +351,8 @@ def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
             return None
         if not (250.0 <= grid.length <= 350.0 and 250.0 <= route.length <= 350.0):
             return None
-        if max(heading_disagreement(grid, static.start.theta, static.goal.theta)) > _AGREE_ANGLE:
+        if any(max(heading_disagreement(r, static.start.theta, static.goal.theta)) > _AGREE_ANGLE
+               for r in (grid, route)):
             return None
         if not check_trajectory(static, grid, include_moving=False).collision_free:
             return None
@@ -384,8 +386,8 @@ def random_city(seed: int, hard: bool = False) -> Scenario:
     Default: they are 250-350 m of route apart, and each heading is the direction the route leaves
     the start / arrives at the goal, so both the grid A* route (``astar_trajectory``) and the
     heading-aware initial path (``initial_path.initial_trajectory``) start and end along the
-    headings (within 75 degrees over their first / last 20 m: a turn at an intersection, never a
-    U-turn in place). ``hard=True``: the goal lies behind the start (40-200 m away, more behind it
+    headings (within 100 degrees over their first / last 20 m: at most a turn at an intersection,
+    never a turn back). ``hard=True``: the goal lies behind the start (40-200 m away, more behind it
     than beside it) with a random lane direction, so the route must turn around (at an
     intersection, around a block); the heading-aware path is 100-500 m; the start never faces a
     dead end at the map edge.
