@@ -193,7 +193,8 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
                     "scenario": info["scenario_id"],
                     "error": f"{type(err).__name__}: {err}",
                 }
-                traceback.print_exc(limit=3)
+                if not isinstance(err, ValueError):  # a ValueError says what it is; others need a trace
+                    traceback.print_exc(limit=3)
             rows.append(row)
             print(
                 f"  {method} seed {seed}: success={row['success']} plan {_num(row['plan_s'])} s, exported "
@@ -263,7 +264,13 @@ def totals(rows: list[dict]) -> str:
 
 
 # --------------------------------------------------------------------------- figure
-def _view(scenario, trajs, pad: float = 8.0):
+def _view(scenario, trajs, pad: float = 8.0, reach: float = 25.0):
+    """(lower-left, upper-right, goal box corners): the start, the exported trajectories and the part
+    of the goal box within ``reach`` m of them (a goal box can be a whole 200 m lanelet), grown by
+    ``pad`` m."""
+    from shapely.geometry import MultiPoint
+    from shapely.geometry import Polygon as ShapelyPolygon
+
     g, r = scenario.goal, scenario.goal_region
     goal = rectangle_corners(
         np.array([g.x]),
@@ -272,14 +279,14 @@ def _view(scenario, trajs, pad: float = 8.0):
         2 * max(r.half_length, 0.5),
         2 * max(r.half_width, 0.5),
     )[0]
-    pts = [np.array([[scenario.start.x, scenario.start.y]]), goal] + [
-        np.column_stack([t.x, t.y]) for t in trajs
-    ]
-    allp = np.vstack(pts)
-    lo, hi = allp.min(axis=0) - pad, allp.max(axis=0) + pad
-    span = max(hi - lo)  # square-ish views read better in a grid of panels
-    mid = 0.5 * (lo + hi)
-    return mid - 0.5 * max(span, 30.0), mid + 0.5 * max(span, 30.0), goal
+    pts = np.vstack(
+        [np.array([[scenario.start.x, scenario.start.y]])] + [np.column_stack([t.x, t.y]) for t in trajs]
+    )
+    near = MultiPoint([tuple(p) for p in pts]).buffer(reach if trajs else 1e3)
+    seen = ShapelyPolygon(goal).intersection(near)
+    if not seen.is_empty:
+        pts = np.vstack([pts, np.asarray(seen.exterior.coords) if hasattr(seen, "exterior") else goal])
+    return pts.min(axis=0) - pad, pts.max(axis=0) + pad, goal
 
 
 def draw_panel(ax, scenario, info, shown: dict, title: str) -> None:
@@ -305,7 +312,7 @@ def draw_panel(ax, scenario, info, shown: dict, title: str) -> None:
     ax.plot(scenario.start.x, scenario.start.y, "o", color="black", ms=4, zorder=6)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")  # fill the panel, keep metres square
     ax.tick_params(labelsize=6)
     ax.set_title(title, fontsize=7)
 
@@ -325,7 +332,9 @@ def plot_report(path: Path, panels: list, methods) -> Path:
             ok = sum(r["cr_accepted"] is True for r in mine)
             parts = sorted({p for r in mine for p in str(r["cr_failed"]).split() if p})
             bad = " (" + ", ".join(parts) + ")" if parts else ""
-            verdicts.append(f"{m} {ok}/{len(mine)}{bad}")
+            errors = sorted({r["error"].split(":")[0] for r in mine if r["error"]})
+            bad += f" [no plan: {', '.join(errors)}]" if errors else ""
+            verdicts.append(f"{m}: {ok}/{len(mine)} accepted{bad}")
         title = name.removesuffix(".xml") + "\n" + "\n".join(verdicts)
         if scenario is None:
             ax.text(0.5, 0.5, rows[0]["error"][:200], ha="center", va="center", wrap=True, fontsize=7)
@@ -348,8 +357,9 @@ def plot_report(path: Path, panels: list, methods) -> Path:
     ]
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(
-        "CommonRoad scenarios: each method's exported KS trajectory (first seed, filled car = last "
-        "state); title: runs accepted by CommonRoad's valid_solution / seeds, failed checks",
+        "CommonRoad scenarios: each method's exported KS trajectory (first seed; filled car = last state)\n"
+        "panel titles: runs accepted by CommonRoad's valid_solution out of the seeds, and the checks "
+        "that failed",
         fontsize=10,
     )
     fig.savefig(path, dpi=110)

@@ -91,7 +91,7 @@ def test_goal_box_lies_inside_the_commonroad_goal(tmp_path, shape):
         path = write_road(tmp_path, goal=goal_state(shape, orientation=(-0.3, 0.3)))
     sc, info = load_commonroad_with_info(path)
     g, r = sc.goal, sc.goal_region
-    assert r.half_length > 0.5 and r.half_width > 0.3
+    assert r.half_length * r.half_width > 1.0  # m^2: a box, not a point
     # every corner of the box, at both ends of the heading tolerance and both ends of the time
     # window, is in the goal by commonroad-io's own test
     corners = rectangle_corners(np.array([g.x]), np.array([g.y]), np.array([g.theta]),
@@ -278,7 +278,8 @@ def test_astar_initial_path_on_the_converted_road(road):
     traj = astar_trajectory(sc, n_poses=40)
     assert check_trajectory(sc, traj, include_moving=False).collision_free
     assert traj.poses[-1, :2] == pytest.approx([sc.goal.x, sc.goal.y])
-    assert 70.0 < traj.length < 75.0  # the road is straight: hardly longer than the 70.1 m line
+    line = math.hypot(sc.goal.x - sc.start.x, sc.goal.y - sc.start.y)
+    assert line <= traj.length < 1.07 * line  # the road is straight: hardly longer than the line
 
 
 def test_goal_reached_time_uses_the_commonroad_goal_region(road):

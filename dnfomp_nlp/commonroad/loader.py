@@ -18,10 +18,12 @@ What the converter does (also in the README):
   ``MIN_DESIRED_SPEED``: a car waiting at a light), clipped into the goal's velocity interval.
 - Goal: the first goal state with a position (CommonRoad's goal states are alternatives). Its
   position set (rectangle, circle, polygon, shape group or lanelets) becomes a target pose and a
-  ``GoalRegion`` box: among candidate points inside the set (points along the goal lanelets' centre
-  lines for a lanelet goal, else a grid over the shape), each with its heading, the one whose
-  largest box centred there, aligned with that heading, inside the set, has the largest area and
-  whose footprint is free of the static map. Heading: the lane direction at the point (goal
+  ``GoalRegion`` box: candidate points inside the set (along the goal lanelets' centre lines for a
+  lanelet goal, else a grid over the shape), each with its heading and the largest box centred
+  there, aligned with that heading, inside the set; of the candidates whose footprint is free of
+  the static map and whose box has at least half the largest box's area, the one whose box is
+  nearest to the start (a chain of goal lanelets: the part the car reaches first), then the
+  largest. Heading: the lane direction at the point (goal
   lanelet, or the lanelet under the point) when there is no orientation interval or the lane
   direction lies inside it; else the interval's midpoint; else the rectangle's orientation or the
   direction from the start. heading_tolerance: the distance to the nearer end of the orientation
@@ -84,7 +86,8 @@ START_MARGIN = 0.5  # m around a start footprint that reaches off the lanelets
 GOAL_SPACING = 1.0  # m between candidate goal points along goal lanelets
 GOAL_GRID = 9  # candidate goal points per side of a shape goal's bounding box
 MAX_CANDIDATES = 80  # candidate goal points evaluated at most (evenly thinned)
-COARSE_WIDTHS, REFINE = 6, 6  # box widths tried per candidate first; candidates then searched fully
+COARSE_WIDTHS = 6  # box widths tried per candidate when comparing candidates
+MIN_BOX_SHARE = 0.5  # a goal point's box must have this share of the largest box's area
 OBSTACLE_END = ("hold", "vanish")
 
 
@@ -357,27 +360,29 @@ def _footprint_free(x: float, y: float, theta: float, ego: EgoSpec, road, static
     return not any(fp.intersects(s) for s in statics)
 
 
-def _best_goal(area, candidates, orient, fallback_heading, ego, road, statics):
-    """The candidate with the largest goal box whose footprint is free (else the largest box).
-
-    Coarse to fine: every candidate with ``COARSE_WIDTHS`` box widths, then the ``REFINE`` best
-    with the full search."""
+def _best_goal(area, candidates, orient, fallback_heading, ego, road, statics, start_xy):
+    """The goal point: among candidates whose footprint is free of the static map (all, when none
+    is) and whose box has at least ``MIN_BOX_SHARE`` of the largest box area, the one whose box the
+    start is nearest to (to the metre; a long chain of goal lanelets: the part the car reaches
+    first), of those the largest box. Boxes are compared with ``COARSE_WIDTHS`` widths; the chosen
+    one is then searched fully."""
+    start = Point(float(start_xy[0]), float(start_xy[1]))
     scored = []
     for x, y, lane_h in candidates:
         theta, tol = _heading_rule(lane_h, orient, fallback_heading)
         free = _footprint_free(x, y, theta, ego, road, statics)
         hl, hw = largest_box(area, x, y, theta, margin=BOX_MARGIN, n_widths=COARSE_WIDTHS)
-        scored.append(((free, hl * hw, hw), (x, y, theta, tol)))
+        reach = rect_polygon(x, y, 2.0 * hl, 2.0 * hw, theta).distance(start) if hl * hw > 0 else 1e9
+        scored.append((free, hl * hw, round(reach), (x, y, theta, tol)))
     if not scored:
         raise ValueError("no point of the goal position set was found inside it (degenerate goal shape)")
-    scored.sort(key=lambda s: s[0], reverse=True)
-    best = None
-    for (free, _, _), (x, y, theta, tol) in scored[:REFINE]:
-        hl, hw = largest_box(area, x, y, theta, margin=BOX_MARGIN)
-        key = (free, hl * hw, hw)
-        if best is None or key > best[0]:
-            best = (key, (x, y, theta, hl, hw, tol))
-    return best[1]
+    if any(s[0] for s in scored):
+        scored = [s for s in scored if s[0]]
+    top = max(s[1] for s in scored)
+    eligible = [s for s in scored if s[1] >= MIN_BOX_SHARE * top]
+    x, y, theta, tol = min(eligible, key=lambda s: (s[2], -s[1]))[3]
+    hl, hw = largest_box(area, x, y, theta, margin=BOX_MARGIN)
+    return x, y, theta, hl, hw, tol
 
 
 def _goal(
@@ -445,7 +450,9 @@ def _goal(
         if len(prims) == 1 and prims[0][0] == "rect" and orient is None:
             fallback = prims[0][5]
         candidates = _goal_candidates(area, goal_lanelets, network, prims, start_xy)
-        x, y, theta, hl, hw, tol = _best_goal(area, candidates, orient, fallback, ego, road, statics)
+        x, y, theta, hl, hw, tol = _best_goal(
+            area, candidates, orient, fallback, ego, road, statics, start_xy
+        )
     region.update(half_length=hl, half_width=hw, heading_tolerance=tol)
     return {"x": x, "y": y, "theta": _wrap(theta)}, region, info
 
