@@ -46,7 +46,7 @@ behind the footprint centre, which is where the single-track model's non-holonom
 - ``collision`` (constraint mode only): the field's logits ``F <= -collision_margin``.
 Variable bounds: x, y within the map, times ``>= dt_min``, the arrival time in the time window.
 
-The field function maps ``P`` (4 x k: the poses 1..N-1 and ``len(segment_u)`` points on every
+The field function maps ``P`` (4 x k: the interior poses and ``len(segment_u)`` points on every
 segment, times on the obstacles' clock) and, when it has a second input, the field parameters to
 logits (1 x m). The analytic part is an SX function (fast derivatives); the field is called on MX,
 because a fast field export is a ``casadi.Callback`` and only MX graphs can call one.
@@ -350,10 +350,10 @@ def pack(poses: np.ndarray) -> np.ndarray:
 
 
 def n_field_points(problem: Problem, config: NlpConfig) -> int:
-    """k of the field function: the poses 1..N-1 plus ``len(segment_u)`` points on each segment."""
+    """k of the field function: the interior poses plus ``len(segment_u)`` points on each segment."""
     if config.collision == "none":
         return 0
-    return (problem.n_poses - 1) * (1 + len(config.segment_u))
+    return (problem.n_poses - 2) + (problem.n_poses - 1) * len(config.segment_u)
 
 
 def _trajectory_vectors(n: int, z: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
@@ -364,9 +364,12 @@ def _trajectory_vectors(n: int, z: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX
 
 
 def _field_points(x, y, th, t, t0, config: NlpConfig) -> ca.SX:
-    """4 x k pose matrix where the field is evaluated: poses 1..N-1, then each u's segment points;
-    times on the obstacles' clock (t + t0)."""
-    cols = [ca.horzcat(x[1:], y[1:], th[1:], t[1:] + t0)]
+    """4 x k pose matrix where the field is evaluated: the interior poses 1..N-2, then each u's segment
+    points (the last segment's reach the final pose's neighbourhood); times on the obstacles' clock.
+
+    The final pose itself is left out: for a point goal it is fixed and checked free, and with it the
+    benchmark's iterations rose (overpass median 57 -> 93) for no gain."""
+    cols = [ca.horzcat(x[1:-1], y[1:-1], th[1:-1], t[1:-1] + t0)]
     for u in config.segment_u:
         sx, sy, sth, st = terms.segment_points(CASADI, x, y, th, t, float(u))
         cols.append(ca.horzcat(sx, sy, sth, st + t0))

@@ -96,7 +96,7 @@ def test_objective_and_constraints_equal_the_numpy_terms(velocity):
         "start_speed": np.r_[step[0] + 0.5 * 3.0 * t[1] ** 2, 0.5 * 3.0 * t[1] ** 2 - step[0]],
         "goal": np.r_[0.0, 0.0, 0.0],
         "goal_speed": np.r_[step[-1], -step[-1]],
-        "collision": disc_numpy(np.vstack([p[1:]] + [numpy_segment_points(p, u) for u in (0.3, 0.7)])),
+        "collision": disc_numpy(np.vstack([p[1:-1]] + [numpy_segment_points(p, u) for u in (0.3, 0.7)])),
     }
     assert set(nlp.g_slices) == set(expected)
     for name, value in expected.items():
@@ -128,7 +128,7 @@ def test_penalty_mode_adds_the_collision_term():
     p = wiggly_poses(2)
     z = nlp.pack(p)
     smooth = float(build_nlp(PROBLEM, W, None, NlpConfig(collision="none")).f(z))
-    logits = disc_numpy(np.vstack([p[1:], numpy_segment_points(p, 0.5)]))
+    logits = disc_numpy(np.vstack([p[1:-1], numpy_segment_points(p, 0.5)]))
     col = W.col * terms.collision_penalty(NUMPY, logits, W.softplus_beta)
     assert float(nlp.f(z)) == pytest.approx(smooth + col, rel=1e-10)
     assert "collision" not in nlp.g_slices

@@ -1,0 +1,82 @@
+"""Every registered method runs through plan() on one small scenario; IPOPT and SQP reach the same plan."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dnfomp_nlp.planning import PLAN_STATUSES, plan
+from dnfomp_nlp.registry import METHODS
+from dnfomp_nlp.scenario import EgoSpec, MovingObstacle, Scenario, StartGoalPose
+
+#: quick settings per method (the defaults are sized for 300 m city maps)
+QUICK = {
+    "ipopt": {},
+    "sqp_osqp": {},
+    "adam": {"iterations": 200, "check_from": 100},
+    "nfomp": {"iterations": 200, "check_from": 100},
+    "replan": {"solver.iterations": 150, "check_from": 50, "replan.iterations": 50, "replan.interval_s": 3.0},
+}
+
+
+def small_crossing() -> Scenario:
+    """A 100 m straight road (y in [0, 14]) with a car crossing it at x = 55 when the ego arrives."""
+    walls = [[[0, -10], [120, -10], [120, 0], [0, 0]], [[0, 14], [120, 14], [120, 24], [0, 24]]]
+    v = EgoSpec().desired_speed
+    t_meet = (55.0 - 10.0) / v
+    t = np.arange(0.0, 20.0, 0.5)
+    car = MovingObstacle(
+        4.9, 1.9, t, np.full(t.size, 55.0), 3.5 + 6.0 * (t - t_meet), np.full(t.size, np.pi / 2)
+    )
+    return Scenario(
+        "small_crossing",
+        (0.0, -10.0, 120.0, 24.0),
+        walls,
+        None,
+        EgoSpec(),
+        StartGoalPose(10.0, 3.5, 0.0),
+        StartGoalPose(100.0, 3.5, 0.0),
+        (car,),
+    )
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return small_crossing()
+
+
+@pytest.fixture(scope="module")
+def nlp_plans(scenario):
+    return {m: plan(scenario, m, seed=0, n_poses=30) for m in ("ipopt", "sqp_osqp")}
+
+
+def test_the_initial_path_collides_with_the_car(scenario):
+    from dnfomp_nlp.geometry import check_trajectory
+    from dnfomp_nlp.planning import initial_path
+
+    report = check_trajectory(scenario, initial_path(scenario, 30))
+    assert not report.collision_free and report.first_collision["what"] == "moving:0"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", sorted(m for m in METHODS if m in QUICK))
+def test_every_method_plans_through_plan(method, scenario, nlp_plans):
+    r = nlp_plans.get(method) or plan(scenario, method, seed=0, n_poses=30, **QUICK[method])
+    assert r.status in PLAN_STATUSES and r.method == method and r.trajectory.n >= 2
+    assert (r.status == "solved") == (r.collision_free and not r.goal_misses and r.converged)
+    if r.status != "solved":
+        assert r.status != "solved" and not r.success
+    if method == "nfomp":  # static: blind to the car, so driven at v_e it meets it
+        assert r.status == "collides"
+    if method in ("ipopt", "sqp_osqp"):
+        assert r.status == "solved", (r.status, r.message)
+    # adam pins the speed to v_e (the paper's equality): on this narrow road it cannot wait for the car,
+    # and its truthful verdict is "collides"; a verdict is all that is asserted for the baselines
+
+
+def test_ipopt_and_sqp_agree_at_plan_level(nlp_plans):
+    a, b = nlp_plans["ipopt"], nlp_plans["sqp_osqp"]
+    assert a.status == b.status == "solved"
+    # same NLP, same field training (same seed): the same local solution, to the solvers' tolerances
+    assert abs(a.objective - b.objective) <= 1e-3 * abs(a.objective)
+    assert np.max(np.abs(a.trajectory.poses - b.trajectory.poses)) < 0.05
