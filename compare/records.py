@@ -192,6 +192,19 @@ def run_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- atomic files
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` and write a probe file in it; OSError naming the folder when that fails
+    (checked before any work, not found out after it)."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise OSError(f"output folder {folder} is not writable: {err.strerror or err}") from None
+
+
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """A temporary path beside ``path`` (same suffix, so writers that read it pick the format) that

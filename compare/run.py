@@ -268,17 +268,6 @@ def _fixed(label: str, scenario: Any) -> Group:
     return Group(label, lambda _seed: scenario, shared=True)
 
 
-def check_writable(folder: Path) -> None:
-    """Create ``folder`` and write a probe file in it; OSError naming the folder when that fails."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".write-test-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise OSError(f"--out {folder} is not writable: {err.strerror or err}") from None
-
-
 def _folder(out: Path | None, group: Group, n_groups: int) -> Path:
     if out is None:
         return Path("results") / group.label
@@ -573,7 +562,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         groups = groups_for(args.scenario)
         folders = [_folder(args.out, group, len(groups)) for group in groups]
         for folder in folders:
-            check_writable(folder)
+            records.check_writable(folder)
         sweep_plan = plan_sweep(groups, s)
         if s.dask:
             client = sweep.connect(s.dask)

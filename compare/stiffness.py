@@ -4,7 +4,9 @@
                                 [--seed 0] [--out DIR]
 
 The plan is a run's trajectory from a ``results.json`` written by ``compare.run`` (the first
-collision-free run of ``--method`` / ``--seed`` when given, else the first run with a trajectory).
+collision-free run of ``--method`` / ``--seed`` when given, else the first run with a trajectory),
+driven on that run's own scenario as recorded in the file (``random`` runs each have their own map);
+``--scenario`` may only name that same scenario.
 Without ``--plan`` the A* path of the scenario is re-timed with :func:`compare.sim.retime`
 (start and stop at rest, comfortable accelerations): that plan is no planner's output and every
 printout and figure says so. Prints a table per stiffness and writes ``stiffness.png`` and
@@ -19,6 +21,7 @@ import sys
 from pathlib import Path
 
 from compare.drive import json_safe, plot_stiffness, stiffness_sweep
+from compare.records import check_writable, write_text
 
 _COLUMNS = (
     ("stiffness", "stiffness", "{:.1f}"),
@@ -84,8 +87,20 @@ def _scenario(name_or_path, fallback: dict | None):
         if name_or_path is None and fallback is not None:
             return Scenario.from_dict(fallback)
         return load_scenario(name_or_path or "crossing")
-    except (ValueError, FileNotFoundError, OSError) as err:
+    except (ValueError, TypeError, KeyError, OSError) as err:
         raise UsageError(f"--scenario: {err}") from None
+
+
+def _recorded_scenario(data: dict, run: dict) -> dict | None:
+    """The scenario dict that ``run`` was planned on: its entry in ``scenarios`` (compare.run writes
+    every scenario there, one per seed for ``random``), else the single ``scenario``."""
+    scenarios = data.get("scenarios")
+    if isinstance(scenarios, dict) and isinstance(scenarios.get(run.get("scenario")), dict):
+        return scenarios[run["scenario"]]
+    single = data.get("scenario")
+    if isinstance(single, dict) and single.get("name") == run.get("scenario"):
+        return single
+    return None
 
 
 def resolve_plan(args) -> tuple[object, object, str]:
@@ -107,7 +122,14 @@ def resolve_plan(args) -> tuple[object, object, str]:
         return scenario, traj, f"{scenario.name}: A* path re-timed from rest (no planner's output)"
     data = _load_results(args.plan)
     run = _pick_run(data["runs"], args.method, args.seed)
-    scenario = _scenario(args.scenario, data.get("scenario"))
+    recorded = _recorded_scenario(data, run)
+    if recorded is None and args.scenario is None:
+        raise UsageError(f"--plan {args.plan}: the scenario {run.get('scenario')!r} of the chosen run is not "
+                         "in the file; give it with --scenario")
+    scenario = _scenario(args.scenario, recorded)
+    if scenario.name != run.get("scenario"):
+        raise UsageError(f"the chosen run was planned on {run.get('scenario')!r}, not on --scenario "
+                         f"{scenario.name!r}: a plan is only driven on its own scenario")
     try:
         traj = Trajectory.from_dict(run["trajectory"])
     except ValueError as err:
@@ -124,17 +146,15 @@ def format_table(rows: dict[float, dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    # nothing here needs torch; if an import pulled it in, keep it to one thread (2 shared cores)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
     parser = _parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, or the parser already printed its one-line error
         return int(exc.code or 0)
-    try:
+    try:  # every input (the plan, its scenario, the output folder) before the drives
         scenario, traj, label = resolve_plan(args)
-    except UsageError as err:
+        check_writable(args.out)
+    except (UsageError, OSError) as err:
         print(f"python -m compare.stiffness: error: {err}", file=sys.stderr)
         return 2
     sweep = stiffness_sweep(scenario, traj)
@@ -142,14 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Driving {label} (kinematic simulation, not BeamNG):")
     print(format_table(rows))
     out = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        print(f"python -m compare.stiffness: error: cannot create --out {out}: {err}", file=sys.stderr)
-        return 2
     png = plot_stiffness(rows, out / "stiffness.png", title=f"Control stiffness: {label}")
-    record = {"plan": label, "rows": [json_safe(rows[s]) for s in sorted(rows, reverse=True)]}
-    (out / "stiffness.json").write_text(json.dumps(record, indent=1))
+    record = {"plan": label, "scenario": scenario.name,
+              "rows": [json_safe(rows[s]) for s in sorted(rows, reverse=True)]}
+    write_text(out / "stiffness.json", json.dumps(record, indent=1))
     print(f"wrote {png} and {out / 'stiffness.json'}")
     return 0
 
