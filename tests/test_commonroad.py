@@ -31,6 +31,7 @@ from dnfomp_nlp.commonroad import (  # noqa: E402
     commonroad_to_dict,
     goal_reached_time,
     hole_free_pieces,
+    largest_box,
     load_commonroad,
     load_commonroad_with_info,
     vehicle_parameters,
@@ -264,6 +265,27 @@ def test_start_on_a_recorded_car_is_reported_as_a_data_problem(tmp_path):
 
 def test_load_scenario_dispatches_xml_files(road):
     assert load_scenario(road).goal == load_commonroad(road).goal
+
+
+def test_largest_box_inside_a_region():
+    region = box(75.0, 2.0, 85.0, 5.0)
+    assert largest_box(region, 80.0, 3.5, 0.0, margin=0.0) == pytest.approx((5.0, 1.5), abs=1e-6)
+    assert largest_box(region, 78.0, 3.5, 0.0, margin=0.0) == pytest.approx((3.0, 1.5), abs=1e-6)
+    assert largest_box(region, 90.0, 3.5, 0.0) == (0.0, 0.0)  # outside
+    # tilted: the box stays inside, and it is the largest of the boxes of that heading
+    hl, hw = largest_box(region, 80.0, 3.5, 0.3, margin=0.0)
+    tilted = Polygon(rectangle_corners(np.array([80.0]), np.array([3.5]), np.array([0.3]), 2 * hl, 2 * hw)[0])
+    assert region.buffer(1e-6).covers(tilted) and hl * hw > 1.5
+    for k in (0.8, 1.25):  # other aspect ratios of the same centre and heading fit worse
+        w = hw * k
+        lo = hl * hw / w * 1.02
+        other = Polygon(
+            rectangle_corners(np.array([80.0]), np.array([3.5]), np.array([0.3]), 2 * lo, 2 * w)[0]
+        )
+        assert not region.covers(other)
+    # a disc: the largest inscribed box is the square of half side r / sqrt(2)
+    disc = Point(0.0, 0.0).buffer(5.0, 256)
+    assert largest_box(disc, 0.0, 0.0, 0.7, margin=0.0) == pytest.approx((3.536, 3.536), rel=0.02)
 
 
 def test_hole_free_pieces_keep_the_hole_out():
