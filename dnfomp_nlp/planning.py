@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from dnfomp_nlp import planners_adam, planners_nlp, planners_sqp  # noqa: F401  (register the methods)
-from dnfomp_nlp.astar import astar_trajectory
 from dnfomp_nlp.config import config_to_dict, override
 from dnfomp_nlp.geometry import CollisionReport, check_scenario, check_trajectory
+from dnfomp_nlp.initial_path import initial_trajectory, time_profile
 from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
@@ -171,10 +171,11 @@ def _check_args(scenario: Any, seed: Any, n_poses: Any, initial: Any) -> Scenari
 
 
 def initial_path(scenario: Scenario, n_poses: int) -> Trajectory:
-    """The start trajectory every method begins from: the static map's shortest path, timed for the
-    scenario (its recorded start speed, its goal time window). Raises NoPathError when none exists."""
+    """The start trajectory every method begins from: the heading-aware, curvature-feasible path of
+    ``dnfomp_nlp.initial_path`` (forward only), timed for the scenario (its recorded start speed, its
+    goal time window). Raises NoPathError when none exists."""
     try:
-        path = astar_trajectory(scenario, n_poses=n_poses)
+        path = initial_trajectory(scenario, n_poses=n_poses)
     except ValueError as err:
         raise NoPathError(str(err)) from None
     return retimed(path, scenario)
@@ -185,21 +186,6 @@ def initial_path(scenario: Scenario, n_poses: int) -> Trajectory:
 INITIAL_ACCEL = 2.0
 
 
-def _profile_times(s: np.ndarray, v0: float, v_cruise: float, accel: float) -> np.ndarray:
-    """Times (s) at arc lengths ``s`` (m) of a profile that changes from v0 to v_cruise at ``accel``
-    (m/s^2) and then cruises."""
-    if abs(v_cruise - v0) < 1e-12:
-        return s / v_cruise
-    a = accel if v_cruise > v0 else -accel
-    d_ramp = (v_cruise**2 - v0**2) / (2 * a)
-    ramp = s <= d_ramp
-    t = np.empty_like(s)
-    t[ramp] = (np.sqrt(np.maximum(v0**2 + 2 * a * s[ramp], 0.0)) - v0) / a
-    t_ramp = (v_cruise - v0) / a
-    t[~ramp] = t_ramp + (s[~ramp] - d_ramp) / v_cruise
-    return t
-
-
 def retimed(path: Trajectory, scenario: Scenario) -> Trajectory:
     """``path`` with times that start at the recorded start speed (if any) and arrive inside the goal
     time window (if any) when the speed limit allows: the cruise speed is lowered until it does."""
@@ -208,20 +194,20 @@ def retimed(path: Trajectory, scenario: Scenario) -> Trajectory:
         return path
     s = path.arclength
     v_max = scenario.ego.desired_speed
-    start = v_max if v0 is None else min(max(v0, 0.0), v_max)
+    start = None if v0 is None else min(v0, v_max)
 
     def times(v_cruise: float) -> np.ndarray:
-        return _profile_times(s, start, v_cruise, INITIAL_ACCEL)
+        return time_profile(s, start, v_cruise, INITIAL_ACCEL)
 
     t = times(v_max)
     if window is not None and t[-1] < window[0]:
         target = window[0] + 0.25 * (min(window[1], window[0] + 8.0) - window[0])
         lo, hi = 1e-3, v_max
-        for _ in range(60):  # arrival time decreases with the cruise speed: bisection
+        for _ in range(60):  # the arrival time falls as the cruise speed rises: bisection
             mid = 0.5 * (lo + hi)
             lo, hi = (lo, mid) if times(mid)[-1] > target else (mid, hi)
         t = times(hi)
-    return Trajectory(path.x, path.y, path.theta, t - t[0])  # s strictly increases, so does t
+    return Trajectory(path.x, path.y, path.theta, t)
 
 
 def plan(
