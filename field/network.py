@@ -86,7 +86,8 @@ class FieldNetwork(nn.Module):
             return self(torch.as_tensor(np.asarray(x, dtype=np.float64))).double().numpy()
 
 
-def _network_blob(model: FieldNetwork, meta: dict | None) -> dict:
+def network_blob(model: FieldNetwork, meta: dict | None = None) -> dict:
+    """The plain dict :func:`save_network` writes: format, class name, config, weights, ``meta``."""
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     return {
         "format": FILE_FORMAT,
@@ -99,7 +100,7 @@ def _network_blob(model: FieldNetwork, meta: dict | None) -> dict:
 
 def save_network(model: FieldNetwork, path: str | Path, meta: dict | None = None) -> None:
     """Write weights, config and JSON-able ``meta`` as a plain dict (``weights_only`` loadable)."""
-    torch.save(_network_blob(model, meta), Path(path))
+    torch.save(network_blob(model, meta), Path(path))
 
 
 def network_from_blob(blob, classes: dict[str, type[FieldNetwork]] | None = None) -> FieldNetwork:

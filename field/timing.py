@@ -1,8 +1,8 @@
 """CPU time of a field export's value, Jacobian and Hessian (used by the field scripts).
 
 Times ``F(P)``, the Jacobian ``dF/dP`` (``k x dk``) and the Hessian of ``lambda^T F`` (as in a
-Lagrangian) over ``k`` columns, alternating between two input sets so that the fast form's
-one-batch cache never hits; ``hessian_after_jacobian`` times the Hessian right after the Jacobian
+Lagrangian) over ``k`` columns, rotating three input sets so that the fast form's one-batch cache
+never hits; ``hessian_after_jacobian`` times the Hessian right after the Jacobian
 at the same inputs (the order IPOPT asks at an accepted iterate, where the cache does hit).
 """
 
@@ -39,15 +39,16 @@ def time_export(
     jac = ca.Function("jacobian", [pmat], [ca.jacobian(out, pmat)])
     hess = ca.Function("hessian", [pmat], [ca.hessian(ca.dot(lam, out), pmat)[0]])
     rng = np.random.default_rng(seed)
-    inputs = [(lo[:, None] + (hi - lo)[:, None] * rng.random((d, k))) for _ in range(2)]
+    inputs = [(lo[:, None] + (hi - lo)[:, None] * rng.random((d, k))) for _ in range(3)]
     res: dict[str, list[float]] = {"value": [], "jacobian": [], "hessian": [], "hessian_after_jacobian": []}
     for fn in (value, jac, hess):
         fn(inputs[0])  # warm-up
     for i in range(repeats):
-        a, b = inputs[i % 2], inputs[(i + 1) % 2]
+        # every timed call but the last sees other inputs than the call before it
+        a, b, c = inputs[i % 3], inputs[(i + 1) % 3], inputs[(i + 2) % 3]
         res["value"].append(_cpu_ms(value, a))
         res["jacobian"].append(_cpu_ms(jac, b))
-        res["hessian"].append(_cpu_ms(hess, a))
-        jac(b)
-        res["hessian_after_jacobian"].append(_cpu_ms(hess, b))
+        res["hessian"].append(_cpu_ms(hess, c))
+        jac(a)
+        res["hessian_after_jacobian"].append(_cpu_ms(hess, a))
     return {key: float(np.median(v)) for key, v in res.items()}
