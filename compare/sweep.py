@@ -155,6 +155,27 @@ def _mark(outcome: Outcome, jobs_on_host: int) -> Outcome:
     return outcome
 
 
+#: record keys that depend on where and when a run ran, not on what it computed
+WHERE_AND_WHEN = ("timings", "host", "jobs_on_host", "worker_host")
+
+
+def record_differences(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]]) -> list[str]:
+    """What differs between two sweeps' records, matched by (scenario, method, seed), apart from
+    :data:`WHERE_AND_WHEN`; an empty list when they agree (trajectories compared exactly)."""
+    def keyed(recs):
+        return {(r["scenario"], r["method"], r["seed"]): r for r in recs}
+
+    ka, kb = keyed(a), keyed(b)
+    out = [f"{k}: only in the first" for k in ka.keys() - kb.keys()]
+    out += [f"{k}: only in the second" for k in kb.keys() - ka.keys()]
+    for k in sorted(ka.keys() & kb.keys(), key=str):
+        ra, rb = ka[k], kb[k]
+        for name in sorted((ra.keys() | rb.keys()) - set(WHERE_AND_WHEN)):
+            if ra.get(name) != rb.get(name):
+                out.append(f"{k}: {name} differs")
+    return out
+
+
 # ----------------------------------------------------------------------------- in this process
 def run_serial(specs: Sequence[RunSpec], sink: Sink) -> bool:
     """Every run in this process, in order; True when Ctrl-C stopped the sweep."""
