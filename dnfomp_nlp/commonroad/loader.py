@@ -326,9 +326,7 @@ def _thin(items: list, n: int) -> list:
     return [items[i] for i in idx]
 
 
-def _goal_candidates(
-    area, goal_lanelets, network, prims, start_xy
-) -> list[tuple[float, float, float | None]]:
+def _goal_candidates(area, goal_lanelets, network) -> list[tuple[float, float, float | None]]:
     """(x, y, lane heading or None) of candidate goal points inside ``area``."""
     out = []
     if goal_lanelets:
@@ -385,23 +383,25 @@ def _best_goal(area, candidates, orient, fallback_heading, ego, road, statics, s
     return x, y, theta, hl, hw, tol
 
 
-def _goal(
-    problem, network, start: dict, ego: EgoSpec, k0: int, dt: float, road, statics
-) -> tuple[dict, dict, dict]:
-    """(goal pose dict, goal_region dict, goal info) of a planning problem (module docstring)."""
-    states = list(problem.goal.state_list)
-    if not states:
-        raise ValueError(f"planning problem {problem.planning_problem_id} has an empty goal region")
-    index = next((i for i, st in enumerate(states) if getattr(st, "position", None) is not None), 0)
-    st = states[index]
+def _lanelets_area(network, ids) -> object:
+    """Union (shapely) of the lanelets ``ids``."""
+    return shapely.union_all([
+        lanelet_polygon(np.asarray(network.find_lanelet_by_id(i).left_vertices),
+                        np.asarray(network.find_lanelet_by_id(i).right_vertices))
+        for i in ids
+    ])  # fmt: skip
+
+
+def _goal_windows(st, problem_id, k0: int, dt: float) -> dict:
+    """The goal state's time window (plan s) and speed window (m/s) as GoalRegion fields."""
     region: dict = {}
     steps = _interval(getattr(st, "time_step", None))
     if steps is not None:
         t_lo, t_hi = round((steps[0] - k0) * dt, 9), round((steps[1] - k0) * dt, 9)
         if t_hi <= 0.0:
             raise ValueError(
-                f"planning problem {problem.planning_problem_id}: the goal time steps {steps} end before "
-                f"or at the initial time step {k0}"
+                f"planning problem {problem_id}: the goal time steps {steps} end before or at the "
+                f"initial time step {k0}"
             )
         region["time"] = [max(t_lo, 0.0), t_hi]
     speed = _interval(getattr(st, "velocity", None))
@@ -409,51 +409,61 @@ def _goal(
         if speed[1] < 0.0:
             raise ValueError(f"goal velocity interval {speed} is backwards driving only; not supported")
         region["speed"] = [max(speed[0], 0.0), speed[1]]
-    orient = _interval(getattr(st, "orientation", None))
-    start_xy = np.array([start["x"], start["y"]])
-    info = {"goal_state_index": index, "goal_states": len(states)}
+    return region
 
+
+def _time_only_goal(network, start: dict, ego: EgoSpec, t_end: float, orient):
+    """(x, y, theta, half_length, half_width, tolerance, info) of a goal without a position: on the
+    lanelet route, as far as the desired speed gets by ``t_end`` s (module docstring)."""
+    reach = max(ego.desired_speed * t_end, 2.0 * ego.length)
+    route = lane_route(network, np.array([start["x"], start["y"]]), start["theta"], reach)
+    s_goal = min(reach, max(route.length - 0.5 * ego.length, 0.5 * route.length))
+    x, y, h = route.pose_at(s_goal)
+    theta, tol = _heading_rule(h, orient, h)
+    hl, hw = largest_box(_lanelets_area(network, route.lanelet_ids), x, y, theta, margin=BOX_MARGIN)
+    info = {"goal_kind": "time-only", "route_lanelets": list(route.lanelet_ids), "route_length": route.length}
+    return x, y, theta, min(hl, 0.5 * s_goal), hw, tol, info
+
+
+def _position_goal(problem, index: int, st, network, start_xy, ego, road, statics, orient):
+    """(x, y, theta, half_length, half_width, tolerance, info) of a goal with a position set."""
+    goal_lanelets = list((problem.goal.lanelets_of_goal_position or {}).get(index, []))
+    if goal_lanelets:
+        area, prims = _lanelets_area(network, goal_lanelets), []
+        info = {"goal_kind": "lanelets", "goal_lanelets": goal_lanelets}
+    else:
+        prims = primitives(st.position)
+        area = shapely.union_all([primitive_geometry(p) for p in prims])
+        info = {"goal_kind": "+".join(sorted({p[0] for p in prims}))}
+    if area.is_empty or area.area <= 0.0:
+        raise ValueError(f"planning problem {problem.planning_problem_id}: the goal position has no area")
+    centre = area.point_on_surface()
+    fallback = math.atan2(centre.y - start_xy[1], centre.x - start_xy[0])
+    if len(prims) == 1 and prims[0][0] == "rect" and orient is None:
+        fallback = prims[0][5]
+    candidates = _goal_candidates(area, goal_lanelets, network)
+    return (*_best_goal(area, candidates, orient, fallback, ego, road, statics, start_xy), info)
+
+
+def _goal(problem, network, start: dict, ego: EgoSpec, k0: int, dt: float, road, statics):
+    """(goal pose dict, goal_region dict, goal info) of a planning problem (module docstring)."""
+    states = list(problem.goal.state_list)
+    if not states:
+        raise ValueError(f"planning problem {problem.planning_problem_id} has an empty goal region")
+    index = next((i for i, st in enumerate(states) if getattr(st, "position", None) is not None), 0)
+    st = states[index]
+    region = _goal_windows(st, problem.planning_problem_id, k0, dt)
+    orient = _interval(getattr(st, "orientation", None))
     if getattr(st, "position", None) is None:
         t_end = region.get("time", [0.0, 10.0])[1]
-        reach = max(ego.desired_speed * t_end, 2.0 * ego.length)
-        route = lane_route(network, start_xy, start["theta"], reach)
-        s_goal = min(reach, max(route.length - 0.5 * ego.length, 0.5 * route.length))
-        x, y, h = route.pose_at(s_goal)
-        lanes = shapely.union_all([
-            lanelet_polygon(np.asarray(network.find_lanelet_by_id(i).left_vertices),
-                            np.asarray(network.find_lanelet_by_id(i).right_vertices))
-            for i in route.lanelet_ids
-        ])  # fmt: skip
-        theta, tol = _heading_rule(h, orient, h)
-        hl, hw = largest_box(lanes, x, y, theta, margin=BOX_MARGIN)
-        hl = min(hl, 0.5 * s_goal)
-        info.update(goal_kind="time-only", route_lanelets=list(route.lanelet_ids), route_length=route.length)
+        x, y, theta, hl, hw, tol, info = _time_only_goal(network, start, ego, t_end, orient)
     else:
-        goal_lanelets = list((problem.goal.lanelets_of_goal_position or {}).get(index, []))
-        if goal_lanelets:
-            area = shapely.union_all([
-                lanelet_polygon(np.asarray(network.find_lanelet_by_id(i).left_vertices),
-                                np.asarray(network.find_lanelet_by_id(i).right_vertices))
-                for i in goal_lanelets
-            ])  # fmt: skip
-            prims = []
-            info["goal_kind"] = "lanelets"
-            info["goal_lanelets"] = goal_lanelets
-        else:
-            prims = primitives(st.position)
-            area = shapely.union_all([primitive_geometry(p) for p in prims])
-            info["goal_kind"] = "+".join(sorted({p[0] for p in prims}))
-        if area.is_empty or area.area <= 0.0:
-            raise ValueError(f"planning problem {problem.planning_problem_id}: the goal position has no area")
-        centre = area.point_on_surface()
-        fallback = math.atan2(centre.y - start_xy[1], centre.x - start_xy[0])
-        if len(prims) == 1 and prims[0][0] == "rect" and orient is None:
-            fallback = prims[0][5]
-        candidates = _goal_candidates(area, goal_lanelets, network, prims, start_xy)
-        x, y, theta, hl, hw, tol = _best_goal(
-            area, candidates, orient, fallback, ego, road, statics, start_xy
+        xy = np.array([start["x"], start["y"]])
+        x, y, theta, hl, hw, tol, info = _position_goal(
+            problem, index, st, network, xy, ego, road, statics, orient
         )
     region.update(half_length=hl, half_width=hw, heading_tolerance=tol)
+    info.update(goal_state_index=index, goal_states=len(states))
     return {"x": x, "y": y, "theta": _wrap(theta)}, region, info
 
 
