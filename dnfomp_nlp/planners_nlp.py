@@ -26,22 +26,16 @@ from typing import Any
 
 import numpy as np
 
+from dnfomp_nlp.collision_models import COLLISION_MODELS, CollisionModel
 from dnfomp_nlp.config import FieldConfig
-from dnfomp_nlp.geometry import (
-    CollisionReport,
-    check_scenario,
-    check_trajectory,
-    label_function,
-    moving_focus_poses,
-)
+from dnfomp_nlp.factored import FactoredConfig
+from dnfomp_nlp.geometry import CollisionReport, check_scenario, check_trajectory
 from dnfomp_nlp.registry import MethodOutput, register_method
 from dnfomp_nlp.scenario import problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory
-from field.export import refresh_casadi, to_casadi
-from field.model import CollisionField
-from field.training import FieldTrainer, TrainConfig
+from field.training import TrainConfig
 from formulations import ipopt
-from formulations.nlp import Nlp, NlpConfig, build_nlp, n_field_points, pack
+from formulations.nlp import Nlp, NlpConfig, pack
 from formulations.problem import Problem, Weights, trajectory_cost
 from formulations.result import SolveResult
 
@@ -116,16 +110,31 @@ class LoopConfig:
 NLP_FIELD = FieldConfig(activation="tanh", fourier_features=16, fourier_time=True)
 
 
+FIELD_MODELS = ("factored", "scenario")
+
+
 @dataclass(frozen=True)
 class NlpPlanConfig:
-    """Everything an NLP planner reads but its solver: the field network, its training, how the
-    problem is posed, the outer loop and the loss weights (Table I; the sensitivity study varies them)."""
+    """Everything an NLP planner reads but its solver.
 
+    field_model: where the collision term comes from (``dnfomp_nlp.collision_models``): "scenario",
+    the paper's per-plan field F(x, y, theta, t) trained on this scenario (``field``, ``train``), or
+    "factored", the cached map field and the shipped pair field (``factored``), nothing trained per
+    plan. nlp: how the problem is posed; loop: the rounds; weights: the loss weights (Table I; the
+    sensitivity study varies them).
+    """
+
+    field_model: str = "scenario"
     field: FieldConfig = NLP_FIELD
     train: TrainConfig = TrainConfig()
+    factored: FactoredConfig = FactoredConfig()
     nlp: NlpConfig = NlpConfig()
     loop: LoopConfig = LoopConfig()
     weights: Weights = Weights()
+
+    def __post_init__(self) -> None:
+        if self.field_model not in FIELD_MODELS:
+            raise ValueError(f"field_model must be one of {FIELD_MODELS}, got {self.field_model!r}")
 
 
 @dataclass(frozen=True)
@@ -178,21 +187,17 @@ class Timings:
 
 @dataclass
 class LoopState:
-    """What the rounds of one plan share (and what a later warm re-solve continues from)."""
+    """What the rounds of one plan share (and what a later warm re-solve or replan continues from)."""
 
     config: NlpPlanConfig
     solver: Solver
     problem: Problem
-    trainer: FieldTrainer
+    model: CollisionModel
     guarded: Any  # the scenario with the safety margin the rounds are accepted against
     seed: int
     nlp: Nlp | None = None  # the last NLP; its analytic part, export and solver instances are reused
-    poses: np.ndarray | None = None  # the last solution (N, 4)
+    poses: np.ndarray | None = None  # the last solution (N, 4), on the plan's clock
     warm: dict | None = None  # the last solution's primal and multipliers
-
-    @property
-    def model(self) -> CollisionField:
-        return self.trainer.model
 
 
 @dataclass
@@ -221,25 +226,6 @@ def with_margin(scenario, margin: float):
         return scenario
 
 
-def _export(state: LoopState, warm: bool) -> Nlp:
-    """The NLP with the field's current weights, and the solver instance built.
-
-    The first round builds the NLP. Later, with a fast-form export the weights are loaded into it in
-    place, so the same NLP and solver instances serve every round; otherwise the field is exported
-    anew and the NLP rebuilt on the previous NLP's analytic part.
-    """
-    cfg, base = state.config, state.nlp
-    if base is not None and cfg.loop.field_form == "fast" and base.field_fn is not None:
-        refresh_casadi(base.field_fn, state.model)
-        nlp = base
-    else:
-        k = n_field_points(state.problem, cfg.nlp)
-        fn = to_casadi(state.model, k, form=cfg.loop.field_form) if k else None
-        nlp = base.with_field(fn) if base is not None else build_nlp(state.problem, cfg.weights, fn, cfg.nlp)
-    state.solver.prepare(nlp, warm)
-    return nlp
-
-
 def _trust_radius(nlp: Nlp, loop: LoopConfig) -> np.ndarray:
     per_pose = [loop.trust_xy, loop.trust_xy, np.inf, loop.trust_t]
     return np.tile(per_pose, nlp.n_poses - 1)
@@ -252,24 +238,30 @@ def _at_trust_bound(nlp: Nlp, z: np.ndarray, tol: float = 1e-5) -> bool:
     return bool(np.any(lo | hi))
 
 
-def _refine_target(poses: np.ndarray, report: CollisionReport, window_s: float) -> np.ndarray:
-    """Where to refine: the whole solution, or its densified stretch around the first collision."""
-    if report.first_collision is None or window_s <= 0:
-        return poses
-    dense = Trajectory.from_poses(poses).densified(max_ds=0.5, max_dt=0.05).poses
-    near = dense[np.abs(dense[:, 3] - report.first_collision["t"]) <= window_s]
-    return near if near.shape[0] >= 2 else poses
+def verify_on_clock(scenario, poses: np.ndarray, t0: float) -> CollisionReport:
+    """The exact check of plan poses (N, 4) whose clock starts at ``t0`` on the scenario's clock."""
+    if t0 == 0.0:
+        return check_trajectory(scenario, poses)
+    shifted = np.array(poses, dtype=float)
+    shifted[:, 3] += t0
+    return check_trajectory(scenario, shifted)
 
 
 def solve_round(
     state: LoopState, z0: np.ndarray, index: int, timings: Timings, t_start: float
 ) -> RoundOutcome:
-    """One round: the field into the NLP, a solve from ``z0`` inside the trust box (warm from the
+    """One round: the model prepares the NLP, a solve from ``z0`` inside the trust box (warm from the
     state's last solution when it has one), the exact check; updates ``state`` and ``timings``.
     t_start: perf_counter() when the plan started (for the trace's wall times)."""
     cfg = state.config
     t0 = time.perf_counter()
-    state.nlp = _export(state, state.warm is not None)
+    if state.nlp is None:
+        state.nlp = state.model.build(state.problem, cfg)
+        first = True
+    else:
+        first = False
+    state.nlp = state.model.before_round(state.nlp, first)
+    state.solver.prepare(state.nlp, state.warm is not None)
     nlp = state.nlp.with_trust_region(z0, _trust_radius(state.nlp, cfg.loop))
     timings.build += time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -277,8 +269,8 @@ def solve_round(
     started = t0 - t_start
     timings.solve += time.perf_counter() - t0
     t0 = time.perf_counter()
-    report = check_trajectory(state.guarded, res.poses)
-    accuracy = float(state.trainer.evaluate(res.poses)["accuracy"])
+    report = verify_on_clock(state.guarded, res.poses, state.problem.t0)
+    accuracy = state.model.accuracy(res.poses)
     timings.check += time.perf_counter() - t0
     state.poses, state.warm = res.poses, res.warm
     record = RoundRecord(
@@ -300,16 +292,11 @@ def _better(a: RoundOutcome | None, b: RoundOutcome) -> bool:
     return a is None or (b.valid, -b.record.cost) > (a.valid, -a.record.cost)
 
 
-def _rounds(
-    state: LoopState,
-    z0: np.ndarray,
-    timings: Timings,
-    max_rounds: int,
-    refine_steps: int,
-    t_start: float,
-    budget_s: float,
+def run_rounds(
+    state: LoopState, z0: np.ndarray, timings: Timings, max_rounds: int, t_start: float, budget_s: float
 ) -> tuple[RoundOutcome, list[RoundOutcome]]:
-    """Rounds until one is valid, the budget is spent or ``max_rounds`` ran; the best and all of them."""
+    """Rounds until one is valid, the model has nothing left to try, the budget is spent or
+    ``max_rounds`` ran; the best and all of them."""
     best, outcomes = None, []
     for r in range(max_rounds):
         out = solve_round(state, z0, r, timings, t_start)
@@ -318,12 +305,11 @@ def _rounds(
             best = out
         if out.valid or time.perf_counter() - t_start > budget_s or r + 1 == max_rounds:
             break
-        t0 = time.perf_counter()
-        if refine_steps > 0:
-            state.trainer.refine(
-                _refine_target(out.result.poses, out.report, state.config.loop.focus_window_s), refine_steps
-            )
-        timings.field_training += time.perf_counter() - t0
+        seconds = state.model.seconds
+        adapted = state.model.adapt(out.result.poses, out.report)
+        timings.field_training += state.model.seconds - seconds
+        if not adapted:
+            break
         z0 = out.result.warm["x"]
         if not state.config.loop.warm_resolve:
             state.warm = None
@@ -333,7 +319,7 @@ def _rounds(
 def run_nlp_outer_loop(
     scenario, initial: Trajectory, seed: int, config: NlpPlanConfig, solver: Solver
 ) -> MethodOutput:
-    """The field-refinement loop around an NLP solver; see the module docstring.
+    """The rounds around an NLP solver with the configured collision model; see the module docstring.
 
     Returns the best round's trajectory (valid rounds first, then the lowest trajectory_cost).
     """
@@ -341,24 +327,12 @@ def run_nlp_outer_loop(
     t_start = time.perf_counter()
     timings = Timings()
     problem = problem_from_scenario(scenario, initial.n)
-
-    t0 = time.perf_counter()
-    model = config.field.build(scenario, seed)
-    focus = moving_focus_poses(scenario, initial.poses) if loop.focus else None
     guarded = with_margin(scenario, loop.safety_margin)
-    trainer = FieldTrainer(model, label_function(guarded), config.train, seed, focus=focus)
-    trainer.train_to_accuracy(
-        initial.poses, target_accuracy=loop.target_accuracy, max_steps=loop.train_max_steps
-    )
-    timings.field_training += time.perf_counter() - t0
-
-    state = LoopState(
-        config=config, solver=solver, problem=problem, trainer=trainer, guarded=guarded, seed=seed
-    )
-    z0 = pack(initial.poses)
-    best, outcomes = _rounds(
-        state, z0, timings, loop.n_rounds, loop.refine_steps, t_start, loop.time_budget_s
-    )
+    model = COLLISION_MODELS[config.field_model](scenario, guarded, initial.poses, config, seed)
+    timings.field_training += model.seconds
+    state = LoopState(config=config, solver=solver, problem=problem, model=model, guarded=guarded, seed=seed)
+    budget = loop.time_budget_s + model.one_off_seconds  # a first-time map field does not eat the budget
+    best, outcomes = run_rounds(state, pack(initial.poses), timings, loop.n_rounds, t_start, budget)
     res = best.result
     state.poses, state.warm = res.poses, res.warm
     trace = [
@@ -366,23 +340,28 @@ def run_nlp_outer_loop(
         for out in outcomes
         for row in out.result.trace
     ]
+    extra = {
+        "warm_state": state,
+        "field_model": model.name,
+        "field_accuracy": best.record.field_accuracy,
+        "best_round": best.record.round,
+        "rounds": [o.record.as_dict() for o in outcomes],
+        "solver": solver.name,
+    }
+    out_timings = timings.as_dict()
+    if model.one_off_seconds:
+        out_timings["map_field_one_off"] = model.one_off_seconds
     return MethodOutput(
         trajectory=Trajectory.from_poses(res.poses),
         status=res.status,
         iterations=sum(o.record.iterations for o in outcomes),
         objective=res.objective,
-        timings=timings.as_dict(),
+        timings=out_timings,
         trace=trace,
         rounds=len(outcomes),
-        field=model,
+        field=model.field,
         message=f"{solver.name}: {res.message}; best round {best.record.round} of {len(outcomes)}",
-        extra={
-            "warm_state": state,
-            "field_accuracy": best.record.field_accuracy,
-            "best_round": best.record.round,
-            "rounds": [o.record.as_dict() for o in outcomes],
-            "solver": solver.name,
-        },
+        extra=extra,
     )
 
 
@@ -429,11 +408,11 @@ def resolve_warm(
     """Re-plan for ``scenario`` (the same map and ends, moved obstacles) from a previous plan.
 
     previous: a PlanResult / MethodOutput of an NLP method (its ``extra["warm_state"]``), or a LoopState.
-    The field (a copy: the previous plan's model stays as it was) is refined for a few steps on the
-    new labels around the previous solution and loaded into the same NLP and solver instance (fast
-    form, in place), and the NLP is solved warm from the previous solution and multipliers; as in the
-    outer loop, a collision starts another round, at most ``max_rounds``. The returned state chains.
-    Timings in seconds: field_training, build, solve, check, verification, total.
+    The collision model follows the new world (the scenario field: a copy refined on the new labels;
+    the factored field: new obstacle parameters), and the same NLP and solver instance solve warm from
+    the previous solution and multipliers; as in the outer loop, a collision starts another round, at
+    most ``max_rounds``. The returned state chains. Timings in s: field_training, build, solve, check,
+    verification, total.
     """
     state = previous if isinstance(previous, LoopState) else getattr(previous, "extra", {}).get("warm_state")
     if state is None:
@@ -441,24 +420,24 @@ def resolve_warm(
     if max_rounds < 1:
         raise ValueError(f"max_rounds must be at least 1, got {max_rounds}")
     loop = state.config.loop
-    steps = loop.replan_refine_steps if refine_steps is None else int(refine_steps)
+    if refine_steps is not None:
+        loop = dataclasses.replace(loop, replan_refine_steps=int(refine_steps))
     t_start = time.perf_counter()
     timings = Timings()
-    t0 = time.perf_counter()
     guarded = with_margin(scenario, loop.safety_margin)
-    trainer = copy.deepcopy(state.trainer)
-    trainer.label_fn = label_function(guarded)
-    if loop.focus:
-        trainer.focus = moving_focus_poses(scenario, state.poses)
-    if steps > 0:
-        trainer.refine(state.poses, steps)
-    timings.field_training += time.perf_counter() - t0
-    new = dataclasses.replace(state, trainer=trainer, guarded=guarded)
-    best, outcomes = _rounds(new, new.nlp.pack(state.poses), timings, max_rounds, steps, t_start, np.inf)
+    model = copy.copy(state.model)
+    model.config = dataclasses.replace(state.config, loop=loop)
+    model.seconds = 0.0
+    keeps_nlp = model.retarget(scenario, guarded, state.poses)
+    timings.field_training += model.seconds
+    new = dataclasses.replace(state, model=model, guarded=guarded, nlp=state.nlp if keeps_nlp else None)
+    best, outcomes = run_rounds(
+        new, new.nlp.pack(state.poses) if new.nlp else pack(state.poses), timings, max_rounds, t_start, np.inf
+    )
     res = best.result
     new.poses, new.warm = res.poses, res.warm
     t0 = time.perf_counter()
-    report = best.report if guarded is scenario else check_trajectory(scenario, res.poses)
+    report = best.report if guarded is scenario else verify_on_clock(scenario, res.poses, new.problem.t0)
     out = timings.as_dict()
     out["verification"] = time.perf_counter() - t0
     out["total"] = time.perf_counter() - t_start

@@ -481,14 +481,14 @@ def _field_hessian(field_fn: ca.Function, config: NlpConfig, weights: Weights, k
                    m: int) -> ca.Function:
     """(P 4 x k, q, lam_f, lam_col m) -> d2 gamma / dvec(P)2, gamma the field's Lagrangian share.
 
-    penalty: gamma = lam_f c sum softplus_beta(F); constraint: gamma = lam_col' F. Built on its own
+    penalty: gamma = lam_f (w_col / k) sum softplus_beta(F); constraint: gamma = lam_col' F. Built on its own
     symbols so that a fast export's block-diagonal Hessian callback is all CasADi calls.
     """
     pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", n_q)
     lam_f, lam_c = ca.MX.sym("lam_f"), ca.MX.sym("lam_c", m if config.collision == "constraint" else 0)
     logits = _field_call(field_fn, pts, q)
     if config.collision == "penalty":
-        gamma = lam_f * (weights.col / m) * CASADI.sum(CASADI.softplus(logits, weights.softplus_beta))
+        gamma = lam_f * (weights.col / k) * CASADI.sum(CASADI.softplus(logits, weights.softplus_beta))
     else:
         gamma = ca.dot(lam_c, logits)
     return ca.Function("field_hessian", [pts, q, lam_f, lam_c], [ca.hessian(gamma, pts)[0]])
@@ -535,7 +535,7 @@ def build_nlp(
     hess = analytic.hess_lag(z, pa, lam_f, lam_g[:n_an])
     if k:
         if config.collision == "penalty":
-            c = weights.col / m
+            c = weights.col / k  # per field point: a factored field's groups each weigh like one field
             beta = weights.softplus_beta
             f_expr = f_expr + c * CASADI.sum(CASADI.softplus(logits, beta))
             sig = 1.0 / (1.0 + ca.exp(-beta * logits))

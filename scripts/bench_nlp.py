@@ -36,7 +36,7 @@ from formulations.problem import trajectory_cost
 
 VARIANTS: dict[str, tuple[str, dict]] = {
     "ipopt": ("ipopt", {}),
-    "ipopt_relu": ("ipopt", {"activation": "relu"}),
+    "ipopt_relu": ("ipopt", {"field.activation": "relu"}),
     "sqp_osqp": ("sqp_osqp", {}),
     "adam": ("adam", {}),
     "nfomp": ("nfomp", {}),

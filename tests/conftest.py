@@ -11,6 +11,14 @@ from formulations.problem import Problem
 
 torch.set_num_threads(1)
 
+
+def pytest_configure(config):
+    """Fields trained by the tests go to a cache of this session, not the user's."""
+    import os
+    import tempfile
+
+    os.environ.setdefault("DNFOMP_CACHE_DIR", tempfile.mkdtemp(prefix="dnfomp-test-cache-"))
+
 ROAD_POSES = 30
 SPEED = 40 / 3.6
 #: a 60 m road, 16 m wide, from (0, 0) heading east to (60, 3)

@@ -80,3 +80,30 @@ def test_ipopt_and_sqp_agree_at_plan_level(nlp_plans):
     # same NLP, same field training (same seed): the same local solution, to the solvers' tolerances
     assert abs(a.objective - b.objective) <= 1e-3 * abs(a.objective)
     assert np.max(np.abs(a.trajectory.poses - b.trajectory.poses)) < 0.05
+
+
+#: a small, quick map field for tests (the default trains for whole city maps)
+TEST_MAP = {
+    "factored.map.steps": 300,
+    "factored.map.n_boundary_set": 60_000,
+    "factored.map.n_uniform_set": 40_000,
+    "factored.map.pool_size": 60_000,
+    "factored.map.n_heldout": 5_000,
+    "factored.map.n_heldout_boundary": 2_000,
+}
+
+
+@pytest.mark.slow
+def test_the_factored_field_plans_without_training_per_plan(scenario):
+    first = plan(scenario, "ipopt", seed=0, n_poses=30, field_model="factored", **TEST_MAP)
+    assert first.extra["field_model"] == "factored"
+    assert (
+        first.timings.get("map_field_one_off", 0.0) > 0.0
+    )  # the first plan on this map trains its map field
+    again = plan(scenario, "ipopt", seed=1, n_poses=30, field_model="factored", **TEST_MAP)
+    assert "map_field_one_off" not in again.timings and again.timings["field_training"] < 1.0  # cached
+    # nothing in the factored plan depends on the seed: the same plan
+    np.testing.assert_array_equal(first.trajectory.poses, again.trajectory.poses)
+    assert first.status in PLAN_STATUSES and (first.status == "solved") == (
+        first.collision_free and first.converged
+    )

@@ -1,0 +1,223 @@
+"""Where the NLP's collision term comes from: a registry of collision models for the NLP planners.
+
+- ``scenario``: the paper's per-plan field ``F(x, y, theta, t)`` (``field.CollisionField``), trained
+  around the initial path on the exact labels of this scenario (static map and moving obstacles), and
+  refined around each solution that collides. The faithful mode; relearned whenever the world changes.
+- ``factored``: a map field for the static map (trained once per map, cached on disk) and the shipped
+  pair field for each moving obstacle, whose trajectory enters the NLP as parameters
+  (:mod:`dnfomp_nlp.factored`). Nothing is trained per plan; a new schedule changes parameters.
+
+A model builds the NLP, prepares it before each round, adapts after a round whose plan collides
+(``adapt`` returns False when it has nothing left to try), and follows a changed world (``retarget``).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from dnfomp_nlp import factored
+from dnfomp_nlp.geometry import CollisionReport, label_function, moving_focus_poses
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.nlp import Nlp, build_nlp, n_field_points
+
+
+class CollisionModel:
+    """Interface of a collision model (see the module docstring). ``seconds``: its own training time (s)."""
+
+    name = ""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self.one_off_seconds = 0.0  # training that later plans on the same map reuse (cached)
+
+    def build(self, problem, config) -> Nlp:
+        raise NotImplementedError
+
+    def before_round(self, nlp: Nlp, first: bool) -> Nlp:
+        raise NotImplementedError
+
+    def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
+        raise NotImplementedError
+
+    def accuracy(self, poses: np.ndarray) -> float:
+        return math.nan
+
+    def retarget(self, scenario, guarded, route: np.ndarray) -> bool:
+        """Follow a changed world (new obstacle predictions); False when the NLP must be rebuilt."""
+        raise NotImplementedError
+
+    @property
+    def field(self) -> Any:
+        return None
+
+
+def _timed(model: CollisionModel, fn, *args):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    model.seconds += time.perf_counter() - t0
+    return out
+
+
+def refine_target(poses: np.ndarray, report: CollisionReport, window_s: float) -> np.ndarray:
+    """Where to refine: the whole solution, or its densified stretch around the first collision."""
+    if report.first_collision is None or window_s <= 0:
+        return poses
+    dense = Trajectory.from_poses(poses).densified(max_ds=0.5, max_dt=0.05).poses
+    near = dense[np.abs(dense[:, 3] - report.first_collision["t"]) <= window_s]
+    return near if near.shape[0] >= 2 else poses
+
+
+class ScenarioField(CollisionModel):
+    """The paper's per-plan field, trained on this scenario's exact labels around the initial path."""
+
+    name = "scenario"
+
+    def __init__(self, scenario, guarded, initial: np.ndarray, config, seed: int) -> None:
+        from field.training import FieldTrainer
+
+        super().__init__()
+        self.config = config
+        loop = config.loop
+        t0 = time.perf_counter()
+        model = config.field.build(scenario, seed)
+        focus = moving_focus_poses(scenario, initial) if loop.focus else None
+        self.trainer = FieldTrainer(model, label_function(guarded), config.train, seed, focus=focus)
+        self.trainer.train_to_accuracy(
+            initial, target_accuracy=loop.target_accuracy, max_steps=loop.train_max_steps
+        )
+        self.seconds += time.perf_counter() - t0
+
+    @property
+    def field(self):
+        return self.trainer.model
+
+    def _export(self, k: int):
+        from field.export import to_casadi
+
+        return to_casadi(self.trainer.model, k, form=self.config.loop.field_form) if k else None
+
+    def build(self, problem, config) -> Nlp:
+        return build_nlp(
+            problem, config.weights, self._export(n_field_points(problem, config.nlp)), config.nlp
+        )
+
+    def before_round(self, nlp: Nlp, first: bool) -> Nlp:
+        from field.export import refresh_casadi
+
+        if first or nlp.field_fn is None:
+            return nlp
+        if self.config.loop.field_form == "fast":  # the weights into the same export: same NLP and solver
+            refresh_casadi(nlp.field_fn, self.trainer.model)
+            return nlp
+        return nlp.with_field(self._export(nlp.n_field_points))
+
+    def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
+        steps = self.config.loop.refine_steps
+        if steps > 0:
+            _timed(
+                self,
+                self.trainer.refine,
+                refine_target(poses, report, self.config.loop.focus_window_s),
+                steps,
+            )
+        return True
+
+    def accuracy(self, poses: np.ndarray) -> float:
+        return float(self.trainer.evaluate(poses)["accuracy"])
+
+    def retarget(self, scenario, guarded, route: np.ndarray) -> bool:
+        """A copy of the field (the earlier plan's stays as it was), refined on the new labels."""
+        t0 = time.perf_counter()
+        self.trainer = copy.deepcopy(self.trainer)
+        self.trainer.label_fn = label_function(guarded)
+        if self.config.loop.focus:
+            self.trainer.focus = moving_focus_poses(scenario, route)
+        steps = self.config.loop.replan_refine_steps
+        if steps > 0:
+            self.trainer.refine(route, steps)
+        self.seconds += time.perf_counter() - t0
+        return True
+
+
+class FactoredField(CollisionModel):
+    """The map field (cached per map) and the shipped pair field per moving obstacle (NLP parameters)."""
+
+    name = "factored"
+
+    def __init__(self, scenario, guarded, initial: np.ndarray, config, seed: int) -> None:
+        from field.pair import load_pair_field
+
+        super().__init__()
+        self.config, self.fc = config, config.factored
+        t0 = time.perf_counter()
+        cached = factored.map_field_for(guarded, self.fc)
+        self.map_field = cached.model
+        self.map_report = dict(cached.meta) if cached.meta else {}
+        self.map_loaded = bool(cached.loaded)
+        elapsed = time.perf_counter() - t0
+        if self.map_loaded:
+            self.seconds += elapsed
+        else:
+            self.one_off_seconds += elapsed
+        self.pair_field = load_pair_field()
+        self.ego_size = (guarded.ego.length, guarded.ego.width)
+        self.grid = factored.obstacle_grid(scenario, self.fc)
+        self._set_world(scenario, initial)
+        self.n_slots = max(1, len(self.slots)) if scenario.moving_obstacles else 0
+
+    def _set_world(self, scenario, route: np.ndarray) -> None:
+        self.scenario = scenario
+        self.slots = factored.select_obstacles(scenario, route, self.fc)
+        self.growth = {i: 0.0 for i in self.slots}  # m added to each side of an obstacle that was hit
+
+    def params(self) -> np.ndarray:
+        obstacles = []
+        for i in self.slots:
+            ob = self.scenario.moving_obstacles[i]
+            g = self.growth[i]
+            obstacles.append(
+                dataclasses.replace(ob, length=ob.length + 2 * g, width=ob.width + 2 * g) if g else ob
+            )
+        return factored.slot_params(obstacles, self.n_slots, self.grid)
+
+    @property
+    def field(self):
+        return self.map_field
+
+    def build(self, problem, config) -> Nlp:
+        from field.export import to_casadi
+
+        k = n_field_points(problem, config.nlp)
+        if config.nlp.collision != "penalty":
+            raise ValueError("the factored collision model supports nlp.collision='penalty' only")
+        map_fn = to_casadi(self.map_field, k)
+        pair_fn = to_casadi(self.pair_field, k * self.n_slots) if self.n_slots else None
+        fn = factored.field_function(map_fn, pair_fn, k, self.n_slots, self.grid, self.ego_size, self.fc)
+        return build_nlp(problem, config.weights, fn, config.nlp, field_params=self.params())
+
+    def before_round(self, nlp: Nlp, first: bool) -> Nlp:
+        return nlp.with_field_params(self.params())
+
+    def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
+        """A plan that hit obstacle i: grow obstacle i by 0.25 m per side (at most 1 m) and solve again."""
+        what = (report.first_collision or {}).get("what", "")
+        if not what.startswith("moving:"):
+            return False  # the map field is fixed; a static collision is reported as it is
+        i = int(what.split(":")[1])
+        if i not in self.growth or self.growth[i] >= 1.0:
+            return False
+        self.growth[i] += 0.25
+        return True
+
+    def retarget(self, scenario, guarded, route: np.ndarray) -> bool:
+        self._set_world(scenario, route)
+        return len(self.slots) <= self.n_slots and (self.n_slots > 0 or not self.slots)
+
+
+COLLISION_MODELS: dict[str, type[CollisionModel]] = {"scenario": ScenarioField, "factored": FactoredField}
