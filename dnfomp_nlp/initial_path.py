@@ -3,26 +3,32 @@
 Why this algorithm. The grid A* (``dnfomp_nlp.astar``) ignores headings, so where the start heading
 points away from the route the optimiser is handed a U-turn in place. Joining Dubins curves to the
 grid path fixes the ends only where the road around them leaves room for the joint, and the grid
-path's corners still need rounding; a Hybrid A* gets headings, turning radius, U-turns at
+path's corners still need rounding; a Hybrid A* gets headings, the turning radius, U-turns at
 intersections and going around a block from one search, so it is the method here:
 
 1. Distance grid: the signed distance to everything the footprint must avoid (map bounds, static
    polygons, the outside of the drivable area), from the grids ``dnfomp_nlp.geometry`` prepares for
-   its exact collision test (built once per map and shared with the verification), read with
-   bilinear interpolation. The car is covered by ``n`` discs along its long axis (their radius
-   exceeds half the width by at most ``ConfigInitialPath.disc_overhang``, so lanes of 3 m still fit).
-2. Heuristic: the grid distance to the goal (one Dijkstra, scipy, from the goal over ~1 m nodes
-   with room for half the car's width), weighted by ``heuristic_weight``.
+   its exact collision test (built once per map, shared with the verification), read with bilinear
+   interpolation. The car is covered by discs along its long axis whose radius exceeds half the
+   width by at most ``InitialPathConfig.disc_overhang`` (0.1 m), so lanes of 3 m still fit.
+2. Heuristics: the position-only grid distance to the goal (scipy Dijkstra over ~1 m nodes with
+   room for half the car's width). Where it misleads, because the start heading points away from
+   the grid route or the goal heading does not point the way the route arrives, a heading-aware
+   cost-to-goal on a coarse lattice (2 m cells x 8 headings, 45-degree arcs at the car's turning
+   radius; one Dijkstra) replaces it; it is also built when a search on the grid distance runs
+   past ``plain_expansions``. Both are weighted by ``heuristic_weight``.
 3. Search over continuous poses (x, y, theta) with a closed set of 1 m x 5 degree cells: each
    expansion drives arcs of ``step`` m at a few curvatures up to ``curvature_factor x max_curvature``
-   (vectorised: every arc's disc samples are tested in one numpy pass), forward only unless
-   ``reverse=True``. Near the goal a Dubins curve to the exact goal pose is tried; the first
-   collision-free one ends the search.
-4. Shortcuts: greedy Dubins connections between the path's poses (same ends, same headings, never
-   a sharper turn) straighten the search's steering wiggles.
+   (vectorised: the disc samples of every arc are tested in one numpy pass), forward only unless
+   ``reverse=True``. Near the goal a Dubins curve to the exact goal pose is tried; the first clear
+   one ends the search.
+4. Shortcuts: greedy Dubins connections between poses along the path (same ends, same headings, no
+   sharper turn) straighten the search's steering wiggles.
 5. Output: ``n_poses`` poses uniform in arc length sampled on the exact arcs (heading = tangent, or
-   tangent + pi on a reversed stretch), checked with ``geometry.check_trajectory`` (poses and the
-   straight chords between them); a failing check reruns the search with a larger margin.
+   tangent + pi on a reversed stretch). The verification (``geometry.check_trajectory``) also tests
+   the straight chords between the poses, which cut inside a turn; the search keeps that sag clear
+   for the expected spacing, and when the verdict still fails the unshortened path is tried, then
+   the search reruns with the real spacing.
 
 Reverse driving: the NLP's ``forward`` constraint forbids it, so the default is forward only and a
 map without a forward path raises ValueError (whose message suggests ``reverse=True``); with
@@ -55,13 +61,22 @@ class InitialPathConfig:
     the path may use (< 1 leaves the optimiser room). steering_levels: curvatures per side as
     fractions of the planning curvature (0 is always included). heading_bins: closed-set heading
     cells per turn. cell: closed-set position cell (m). margin: clearance beyond the disc cover the
-    search keeps (m). disc_overhang: how far the covering discs may reach past the car's sides (m).
-    heuristic_weight: weight on the grid distance (> 1 trades optimality for speed).
+    search keeps (m). clearance: the clearance it prefers (m; the NLP's field keeps a 0.3 m safety
+    margin): an arc with less costs up to ``clearance_cost`` times its length more, and shortcuts
+    keep it where the path had it. disc_overhang: how far the covering discs may reach past the
+    car's sides (m).
+    heuristic_weight: weight on the heuristic (> 1 trades optimality for speed).
     steer_cost, change_cost: extra cost per metre at full steering and per metre-equivalent of a
     steering change (m). reverse_cost: cost factor on reversed metres; switch_cost: cost of a change
     of direction (m). shot_distance: Dubins shots to the goal are tried within this grid distance of
-    it (m). max_expansions: search budget. retry_margin: added to ``margin`` for the one rerun after a
-    failed final check (m). shortcut: straighten the path with Dubins shortcuts.
+    it (m). lattice_cell: cell of the heading-aware lattice heuristic (m; 0 = never use it).
+    plain_expansions: budget of a search on the position-only heuristic before the lattice is built
+    (and of a rerun for wide pose spacing). lattice_penalty: added to the grid distance of a state
+    the lattice does not reach (m). max_expansions: search budget. batch: states expanded together
+    once ``batch_after`` have been (those within ``batch_slack`` m of the best f; 1 = plain
+    best-first): one numpy pass tests all their arcs. retry_margin: added to
+    ``margin`` for the last rerun after failed verdicts (m). shortcut: straighten the path with
+    Dubins shortcuts.
     """
 
     step: float = 2.0
@@ -70,6 +85,8 @@ class InitialPathConfig:
     heading_bins: int = 72
     cell: float = 1.0
     margin: float = 0.1
+    clearance: float = 0.5
+    clearance_cost: float = 1.0
     disc_overhang: float = 0.1
     heuristic_weight: float = 1.5
     steer_cost: float = 0.05
@@ -81,14 +98,18 @@ class InitialPathConfig:
     plain_expansions: int = 3000
     lattice_penalty: float = 30.0
     max_expansions: int = 30000
+    batch: int = 8
+    batch_after: int = 300
+    batch_slack: float = 1.0
     retry_margin: float = 0.3
     shortcut: bool = True
 
     def __post_init__(self) -> None:
         for key in ("step", "cell", "disc_overhang", "heuristic_weight", "reverse_cost", "shot_distance",
-                    "retry_margin"):
+                    "retry_margin", "clearance"):
             _positive_number(key, getattr(self, key))
-        for key in ("margin", "steer_cost", "change_cost", "switch_cost", "lattice_cell", "lattice_penalty"):
+        for key in ("margin", "steer_cost", "change_cost", "switch_cost", "lattice_cell", "lattice_penalty",
+                    "batch_slack", "clearance_cost"):
             v = _number(key, getattr(self, key))
             if v < 0:
                 raise ValueError(f"{key} must be >= 0, got {v!r}")
@@ -100,10 +121,11 @@ class InitialPathConfig:
             raise ValueError(f"steering_levels must be a non-empty tuple of fractions in (0, 1], "
                              f"got {self.steering_levels!r}")
         object.__setattr__(self, "steering_levels", tuple(float(v) for v in levels))
-        for key in ("heading_bins", "max_expansions", "plain_expansions"):
+        for key, least in (("heading_bins", 8), ("max_expansions", 8), ("plain_expansions", 8), ("batch", 1),
+                           ("batch_after", 0)):
             v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 8:
-                raise ValueError(f"{key} must be an integer >= 8, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+                raise ValueError(f"{key} must be an integer >= {least}, got {v!r}")
         if not isinstance(self.shortcut, bool):
             raise ValueError(f"shortcut must be True or False, got {self.shortcut!r}")
 
@@ -513,39 +535,20 @@ def _segments_clear(clear: _Clearance, pose, segments, need: float, chord: float
     return bool(np.all(clear.pose_clearance(poses) >= need + _sag(kappa, chord)))
 
 
-def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice | None,
-            cfg: InitialPathConfig, reverse: bool, margin: float, chord: float, budget: int,
-            stats: dict | None = None):
-    """Hybrid A* from the start to the goal pose: (start pose, segments) or raises _NoPath.
-
-    Every sample keeps ``margin`` m beyond the disc cover plus the sag of an output chord of
-    ``chord`` m on its arc (the verification interpolates straight between the output poses)."""
-    dist, hx0, hy0, hh = grid.to_goal, grid.x0, grid.y0, grid.h
+def _heuristic_fn(grid: _GridDistances, lattice: _Lattice | None, penalty: float):
+    """Cost-to-go h(x, y, theta) (m, scalar Python: cheaper than numpy for a few states): the grid
+    distance, or where the lattice is given the larger of it and the lattice cost (a state the
+    lattice does not reach: grid distance + ``penalty``)."""
+    dist, hx0, hy0, inv_h = grid.to_goal, grid.x0, grid.y0, 1.0 / grid.h
     hnx, hny = dist.shape
-    kappa = cfg.curvature_factor * scenario.ego.max_curvature
-    radius = 1.0 / kappa
-    prims = _primitives(cfg, kappa, clear.offsets, reverse)
-    n_prims = prims.d.size
-    st, gl = scenario.start, scenario.goal
-    start = (st.x, st.y, st.theta)
-    goal = (gl.x, gl.y, gl.theta)
-    prim_need = margin + _sag(prims.kappa, chord)
-    # a start or goal closer to the map than the cover allows may still be legal (the exact test
-    # decides): within a car length or so of them accept the clearance they have
-    start_clear = float(clear.pose_clearance(np.array([start]))[0]) - 1e-3
-    goal_clear = float(clear.pose_clearance(np.array([goal]))[0]) - 1e-3
-    near_end = 1.5 * scenario.ego.length
-    shot_need = min(margin, goal_clear)
-
     lat = lattice.dist if lattice is not None else None
     lnx, lny = (lat.shape[0], lat.shape[1]) if lat is not None else (0, 0)
     lx0, ly0, linv = (lattice.x0, lattice.y0, 1.0 / lattice.c) if lattice is not None else (0.0, 0.0, 1.0)
     bin8 = _LAT_DIRS / _TWO_PI
-    penalty = cfg.lattice_penalty
 
     def h_at(x: float, y: float, th: float) -> float:
-        i = int(round((x - hx0) / hh))
-        j = int(round((y - hy0) / hh))
+        i = int(round((x - hx0) * inv_h))
+        j = int(round((y - hy0) * inv_h))
         if not (0 <= i < hnx and 0 <= j < hny):
             return math.inf
         hg = float(dist[i, j])
@@ -555,13 +558,42 @@ def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice
         lj = int(round((y - ly0) * linv))
         if not (0 <= li < lnx and 0 <= lj < lny):
             return hg + penalty
-        kf = (th % _TWO_PI) * bin8
-        k0 = int(kf) % _LAT_DIRS
+        k0 = int((th % _TWO_PI) * bin8) % _LAT_DIRS
         hl = min(lat[li, lj, k0], lat[li, lj, (k0 + 1) % _LAT_DIRS])
         # a state the coarse lattice does not know (snapped into a wall, say) is not pruned, only
         # put behind the ones it knows
         return max(hg, float(hl)) if hl != math.inf else hg + penalty
 
+    return h_at
+
+
+def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice | None,
+            cfg: InitialPathConfig, reverse: bool, margin: float, chord: float, budget: int,
+            stats: dict | None = None):
+    """Hybrid A* from the start to the goal pose: (start pose, segments) or raises _NoPath.
+
+    Every sample keeps ``margin`` m beyond the disc cover plus the sag of an output chord of
+    ``chord`` m on its arc (the verification interpolates straight between the output poses).
+    After ``cfg.batch_after`` expansions, up to ``cfg.batch`` open states whose f lies within
+    ``cfg.batch_slack`` m of the best are expanded together: their arcs are tested in one numpy
+    pass (numpy's per-call overhead dominates the test of one state's few arcs)."""
+    kappa = cfg.curvature_factor * scenario.ego.max_curvature
+    radius = 1.0 / kappa
+    prims = _primitives(cfg, kappa, clear.offsets, reverse)
+    n_prims = prims.d.size
+    st, gl = scenario.start, scenario.goal
+    start = (st.x, st.y, st.theta)
+    goal = (gl.x, gl.y, gl.theta)
+    prim_sag = _sag(prims.kappa, chord)
+    prim_need = margin + prim_sag
+    # a start or goal closer to the map than the cover allows may still be legal (the exact test
+    # decides): within a car length or so of them accept the clearance they have
+    start_clear = float(clear.pose_clearance(np.array([start]))[0]) - 1e-3
+    goal_clear = float(clear.pose_clearance(np.array([goal]))[0]) - 1e-3
+    near_end = 1.5 * scenario.ego.length
+    shot_need = min(margin, goal_clear)
+    shot_pref = max(shot_need, min(cfg.clearance, goal_clear))
+    h_at = _heuristic_fn(grid, lattice, cfg.lattice_penalty)
     h0 = h_at(*start)
     if not math.isfinite(h0):
         raise _NoPath("disconnected")
@@ -580,59 +612,85 @@ def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice
     step = cfg.step
     level = prims.level.tolist()
     dirs = prims.d.tolist()
-    cost = step * (1.0 + cfg.steer_cost * np.abs(prims.level)) * np.where(prims.d < 0, cfg.reverse_cost, 1.0)
-    cost = cost.tolist()
+    cost_arr = step * (1.0 + cfg.steer_cost * np.abs(prims.level))
+    cost_arr = cost_arr * np.where(prims.d < 0, cfg.reverse_cost, 1.0)
+    cost = cost_arr.tolist()
     change = cfg.change_cost * step
-    xs, ys, ths, gs, parent, prim_of = [start[0]], [start[1]], [start[2]], [0.0], [-1], [-1]
+    sx, sy = prims.sx.reshape(1, -1), prims.sy.reshape(1, -1)
+    # per node: pose, cost so far, heuristic, closed-set key, parent, primitive that reached it
+    xs, ys, ths, gs, hs = [start[0]], [start[1]], [start[2]], [0.0], [h0]
+    ks, parent, prim_of = [key(*start)], [-1], [-1]
     best: dict[int, float] = {}
     closed: set[int] = set()
     heap = [(w * h0, 0)]
     expansions = 0
     since_shot, h_shot = 0, math.inf
     while heap:
-        _, node = heapq.heappop(heap)
-        x, y, th = xs[node], ys[node], ths[node]
-        k_node = key(x, y, th)
-        if k_node in closed:
+        # one state at a time while the search goes well; once it has to explore, several at once
+        batch = 1 if expansions < cfg.batch_after else cfg.batch
+        nodes: list[int] = []
+        f_first = None
+        while heap and len(nodes) < batch:
+            if f_first is not None and heap[0][0] > f_first + cfg.batch_slack:
+                break
+            f, node = heapq.heappop(heap)
+            if ks[node] in closed:
+                continue
+            closed.add(ks[node])
+            f_first = f if f_first is None else f_first
+            nodes.append(node)
+        if not nodes:
             continue
-        closed.add(k_node)
-        expansions += 1
+        expansions += len(nodes)
         if expansions > budget:
             raise _NoPath("budget")
         # an analytic Dubins curve to the exact goal pose ends the search when it is clear; tried
         # when the search gets nearer the goal than at the last try, else every few expansions
-        h_node = h_at(x, y, th)
-        since_shot += 1
-        if h_node <= cfg.shot_distance and (h_node < h_shot - 0.5 * step or since_shot >= 8):
-            since_shot, h_shot = 0, min(h_shot, h_node)
-            for _length, segs in dubins_words((x, y, th), goal, radius)[:2]:
-                if _segments_clear(clear, (x, y, th), segs, shot_need, chord):
-                    if stats is not None:
-                        stats.update(expansions=expansions, states=len(xs))
-                    return start, _chain(node, parent, prim_of, prims, step) + segs
-        c, s = math.cos(th), math.sin(th)
-        gx = x + c * prims.sx - s * prims.sy
-        gy = y + s * prims.sx + c * prims.sy
-        clr = (clear.at(gx, gy) - clear.radius).reshape(n_prims, -1).min(axis=1)
-        need = prim_need
-        if math.hypot(x - start[0], y - start[1]) < near_end:
-            need = np.minimum(need, start_clear)
-        if math.hypot(x - goal[0], y - goal[1]) < near_end:
-            need = np.minimum(need, goal_clear)
-        ok = np.flatnonzero(clr >= need)
-        if ok.size == 0:
+        for node in nodes:
+            h_node = hs[node]
+            since_shot += 1
+            if h_node <= cfg.shot_distance and (h_node < h_shot - 0.5 * step or since_shot >= 8):
+                since_shot, h_shot = 0, min(h_shot, h_node)
+                q = (xs[node], ys[node], ths[node])
+                # the preferred clearance first; the bare margin only close to the goal, so that a
+                # long shot does not scrape past a corner the search could have rounded
+                needs = (shot_pref, shot_need) if h_node < 2 * near_end else (shot_pref,)
+                for need_shot in needs:
+                    for _length, segs in dubins_words(q, goal, radius)[:2]:
+                        if _segments_clear(clear, q, segs, need_shot, chord):
+                            if stats is not None:
+                                stats.update(expansions=expansions, states=len(xs))
+                            return start, _chain(node, parent, prim_of, prims, step) + segs
+        x = np.array([[xs[n]] for n in nodes])
+        y = np.array([[ys[n]] for n in nodes])
+        th = np.array([[ths[n]] for n in nodes])
+        c, s = np.cos(th), np.sin(th)
+        clr = clear.at(x + c * sx - s * sy, y + s * sx + c * sy).reshape(len(nodes), n_prims, -1)
+        clr = clr.min(axis=2) - clear.radius
+        floors = [min(start_clear if math.hypot(xs[n] - start[0], ys[n] - start[1]) < near_end else math.inf,
+                      goal_clear if math.hypot(xs[n] - goal[0], ys[n] - goal[1]) < near_end else math.inf)
+                  for n in nodes]
+        need = prim_need if min(floors) == math.inf else np.minimum(prim_need, np.array(floors)[:, None])
+        bi, pi = np.nonzero(clr >= need)
+        if bi.size == 0:
             continue
-        ex = (x + c * prims.end[ok, 0] - s * prims.end[ok, 1]).tolist()
-        ey = (y + s * prims.end[ok, 0] + c * prims.end[ok, 1]).tolist()
-        eth = (th + prims.end[ok, 2]).tolist()
-        pp = prim_of[node]
-        g0 = gs[node]
-        for m, p in enumerate(ok.tolist()):
+        # less than the preferred clearance (of the output's chords, which cut inside an arc by its
+        # sag) costs extra, so the path keeps off walls where it can
+        spare = clr[bi, pi] - prim_sag[pi]
+        tight = np.clip(1.0 - spare / cfg.clearance, 0.0, 1.0) * (cfg.clearance_cost * cost_arr[pi])
+        tight = tight.tolist()
+        cb, sb = c[bi, 0], s[bi, 0]
+        ex = (x[bi, 0] + cb * prims.end[pi, 0] - sb * prims.end[pi, 1]).tolist()
+        ey = (y[bi, 0] + sb * prims.end[pi, 0] + cb * prims.end[pi, 1]).tolist()
+        eth = (th[bi, 0] + prims.end[pi, 2]).tolist()
+        for m, (b, p) in enumerate(zip(bi.tolist(), pi.tolist(), strict=True)):
+            node = nodes[b]
             nx_, ny_, nth = ex[m], ey[m], eth[m]
             h = h_at(nx_, ny_, nth)
             if h == math.inf:
                 continue
-            g = g0 + cost[p]
+            g = gs[node] + cost[p] + tight[m]
+            pp = prim_of[node]
             if pp >= 0:
                 g += change * abs(level[p] - level[pp])
                 if dirs[p] != dirs[pp]:
@@ -647,6 +705,8 @@ def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice
             ys.append(ny_)
             ths.append(nth)
             gs.append(g)
+            hs.append(h)
+            ks.append(k)
             parent.append(node)
             prim_of.append(p)
             heapq.heappush(heap, (g + w * h, len(xs) - 1))
@@ -675,8 +735,11 @@ def _merge(segs: list) -> list:
 
 # ----------------------------------------------------------------------------- shortcuts
 def _shortcut(clear: _Clearance, start, segments, radius: float, need: float, chord: float,
-              spacing: float = 2.0) -> list:
-    """Greedy Dubins shortcuts between poses along each forward stretch (reversed stretches kept)."""
+              prefer: float, spacing: float = 2.0) -> list:
+    """Greedy Dubins shortcuts between poses along each forward stretch (reversed stretches kept).
+
+    A shortcut keeps ``need`` m beyond the disc cover (plus the chord sag), and as much as the path
+    it replaces had, up to ``prefer`` m."""
     out: list = []
     pose = start
     i = 0
@@ -686,7 +749,7 @@ def _shortcut(clear: _Clearance, start, segments, radius: float, need: float, ch
             j += 1
         stretch = segments[i:j]
         if stretch[0][0] > 0:
-            out += _shortcut_stretch(clear, pose, stretch, radius, need, chord, spacing)
+            out += _shortcut_stretch(clear, pose, stretch, radius, need, chord, prefer, spacing)
         else:
             out += stretch
         for d, k, ell in stretch:
@@ -695,29 +758,47 @@ def _shortcut(clear: _Clearance, start, segments, radius: float, need: float, ch
     return _merge(out)
 
 
-def _shortcut_stretch(clear, pose, segs, radius, need, chord, spacing) -> list:
+def _shortcut_stretch(clear, pose, segs, radius, need, chord, prefer, spacing) -> list:
     total = sum(s[2] for s in segs)
     n = max(2, int(round(total / spacing)) + 1)
     s_way = np.linspace(0.0, total, n)
     way = _sample_path(pose, segs, s_way)
     way[0] = pose
     way[-1] = _sample_path(pose, segs, np.array([total]))[0]
+    # the path's own clearance between consecutive waypoints (beyond the disc cover and the sag)
+    fine = np.linspace(0.0, total, max(2, int(math.ceil(total / 0.4)) + 1))
+    poses, kappa = _sample_path(pose, segs, fine, with_kappa=True)
+    spare = clear.pose_clearance(poses) - _sag(kappa, chord)
+    gap = np.minimum.reduceat(spare, np.searchsorted(fine, s_way[:-1], side="left"))
     out: list = []
     a = 0
+
+    def reach(b: int):
+        keep = max(need, min(prefer, float(gap[a:b].min())) - 1e-3)
+        return _clear_dubins(clear, way[a], way[b], s_way[b] - s_way[a], radius, keep, chord)
+
     while a < n - 1:
-        # the furthest waypoint reachable by a clear Dubins curve no longer than the path: a
-        # bisection that probes the far end first (often the whole rest of a straight stretch)
+        # the furthest waypoint reachable by a clear Dubins curve no longer than the path:
+        # galloping out from the next waypoint (a probe costs in proportion to its length, so
+        # short ones first), then bisection of the last gap
         best = None
-        lo, hi = a + 1, n - 1
-        probe = hi
-        while lo <= hi:
-            segs_ab = _clear_dubins(clear, way[a], way[probe], s_way[probe] - s_way[a], radius, need, chord)
-            if segs_ab is not None:
-                best = (probe, segs_ab)
-                lo = probe + 1
-            else:
-                hi = probe - 1
-            probe = (lo + hi + 1) // 2
+        lo, hi, jump = a, n, 1
+        while lo < n - 1:
+            b = min(a + jump, n - 1)
+            segs_ab = reach(b)
+            if segs_ab is None:
+                hi = b
+                break
+            best, lo = (b, segs_ab), b
+            jump *= 2
+        if best is None or best[0] < n - 1:
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                segs_ab = reach(mid)
+                if segs_ab is None:
+                    hi = mid
+                else:
+                    best, lo = (mid, segs_ab), mid
         if best is None:  # keep the path itself to the next waypoint
             out += _sub_segments(segs, s_way[a], s_way[a + 1])
             a += 1
@@ -830,7 +911,7 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
         chord = max(chord, sum(seg[2] for seg in segs) / (n - 1))
         candidates = [segs]
         if cfg.shortcut:
-            candidates.insert(0, _shortcut(clear, start, segs, 1.0 / kappa, margin, chord))
+            candidates.insert(0, _shortcut(clear, start, segs, 1.0 / kappa, margin, chord, cfg.clearance))
         for cand in candidates:
             traj = _to_trajectory(scenario, start, cand, n)
             # the verdict of check_trajectory(include_moving=False): the same dense poses, without
