@@ -4,7 +4,10 @@ The public face of the project::
 
     import dnfomp_nlp
     result = dnfomp_nlp.plan("crossing", method="ipopt", seed=0)
-    result.success, result.collision_free, result.timings, result.metrics
+    result.status, result.collision_free, result.timings, result.metrics
+
+    planner = dnfomp_nlp.Planner("crossing", method="ipopt")   # plan, then replan warm
+    planner.plan(); planner.replan(t0=1.0)
 
 Methods (``dnfomp_nlp.METHODS``): ``ipopt`` and ``sqp_osqp`` (the NLP), ``adam`` (the paper's
 optimiser, DNFOMP), ``nfomp`` (its static baseline), ``replan`` (continuous replanning); the optional
@@ -31,6 +34,9 @@ _LAZY = {
     "path_metrics": "dnfomp_nlp.metrics",
     "PlanResult": "dnfomp_nlp.planning",
     "plan": "dnfomp_nlp.planning",
+    "Planner": "dnfomp_nlp.planner",
+    "GoalRegion": "dnfomp_nlp.scenario",
+    "check_scenario": "dnfomp_nlp.geometry",
     "EgoSpec": "dnfomp_nlp.scenario",
     "MovingObstacle": "dnfomp_nlp.scenario",
     "Scenario": "dnfomp_nlp.scenario",
@@ -49,11 +55,14 @@ __all__ = [
     "CollisionReport",
     "EgoSpec",
     "MovingObstacle",
+    "GoalRegion",
     "PlanResult",
+    "Planner",
     "Scenario",
     "StartGoalPose",
     "Trajectory",
     "astar_trajectory",
+    "check_scenario",
     "check_trajectory",
     "collision_mask",
     "load_scenario",

@@ -378,6 +378,10 @@ def ipopt_solver(config: IpoptPlanConfig) -> Solver:
     return Solver("ipopt", solve_fn, prepare_fn)
 
 
+#: the NLP methods' solvers by method name (``dnfomp_nlp.Planner`` replans with them)
+NLP_SOLVERS: dict[str, Callable[[Any], Solver]] = {"ipopt": ipopt_solver}
+
+
 @register_method(
     "ipopt",
     IpoptPlanConfig,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dnfomp_nlp.planners_nlp import NlpPlanConfig, Solver, run_nlp_outer_loop
+from dnfomp_nlp.planners_nlp import NLP_SOLVERS, NlpPlanConfig, Solver, run_nlp_outer_loop
 from dnfomp_nlp.registry import MethodOutput, register_method
 from dnfomp_nlp.trajectory import Trajectory
 from formulations import sqp_osqp
@@ -37,6 +37,9 @@ def sqp_solver(config: SqpPlanConfig) -> Solver:
         sqp_osqp.prepare(nlp, opts)
 
     return Solver("sqp_osqp", solve_fn, prepare_fn)
+
+
+NLP_SOLVERS["sqp_osqp"] = sqp_solver
 
 
 @register_method("sqp_osqp", SqpPlanConfig, "DNFOMP as an NLP: SQP with a Gauss-Newton Hessian, l1-merit "

@@ -234,16 +234,34 @@ def plan(
     initial = initial_path(scenario, int(n_poses)) if initial is None else initial
     timings["initial_path"] = time.perf_counter() - t0
     out = METHODS[method].run(scenario, initial, int(seed), config)
-    timings.update(out.timings)
+    return verified_result(scenario, method, int(seed), initial, out, config, timings, t_start)
+
+
+def verified_result(
+    scenario: Scenario,
+    method: str,
+    seed: int,
+    initial: Trajectory,
+    out: Any,
+    config: Any,
+    timings: dict[str, float],
+    t_start: float,
+    problem: Any = None,
+) -> PlanResult:
+    """The PlanResult of a method's output: exact verification (moving obstacles included), the goal
+    region, metrics, residuals and the verdict. ``out`` is a ``registry.MethodOutput`` whose trajectory
+    is on the scenario's clock; problem: the one it was planned for (default: the scenario's)."""
+    timings = {**timings, **out.timings}
     t0 = time.perf_counter()
     report = check_trajectory(scenario, out.trajectory)
     misses = goal_misses(scenario, out.trajectory)
     timings["verification"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    problem = problem_from_scenario(scenario, out.trajectory.n)
+    if problem is None:
+        problem = problem_from_scenario(scenario, out.trajectory.n)
     return PlanResult(
         method=method,
-        seed=int(seed),
+        seed=seed,
         scenario=scenario.name,
         trajectory=out.trajectory,
         initial=initial,
