@@ -405,20 +405,65 @@ def clearances(scenario, poses) -> tuple[np.ndarray, np.ndarray]:
 def _clearances(scenario, p: np.ndarray, include_moving: bool) -> tuple[np.ndarray, np.ndarray]:
     geo = _static(scenario)
     corners = rectangle_corners(p[:, 0], p[:, 1], p[:, 2], geo.length, geo.width)
+    rects = _rect_polygons(corners)
+    static = np.minimum(_edge_distance(geo, corners), geo.region_distances(rects))
+    return static, _moving_distances(scenario, p, include_moving)
+
+
+def _edge_distance(geo: _StaticGeometry, corners: np.ndarray) -> np.ndarray:
     xmin, ymin, xmax, ymax = geo.bounds
     cx, cy = corners[..., 0], corners[..., 1]
-    to_edge = np.minimum.reduce([cx - xmin, xmax - cx, cy - ymin, ymax - cy]).min(axis=1)
-    rects = _rect_polygons(corners)
-    static = np.minimum(np.maximum(to_edge, 0.0), geo.region_distances(rects))
+    return np.maximum(np.minimum.reduce([cx - xmin, xmax - cx, cy - ymin, ymax - cy]).min(axis=1), 0.0)
+
+
+def _moving_distances(scenario, p: np.ndarray, include_moving: bool) -> np.ndarray:
+    """Exact distance (K,) from the ego at each pose to the nearest existing moving obstacle (0 when
+    they touch or overlap; inf when none exists): rectangle-pair signed distances in numpy."""
+    from field.rectangles import signed_distance
+
+    ego = scenario.ego
     moving = np.full(p.shape[0], np.inf)
     for obs in scenario.moving_obstacles if include_moving else ():
         live = obs.exists_at(p[:, 3])
         if not np.any(live):
             continue
         q = obs.pose_at(p[live, 3])
-        orects = _rect_polygons(rectangle_corners(q[:, 0], q[:, 1], q[:, 2], obs.length, obs.width))
-        moving[live] = np.minimum(moving[live], shapely.distance(rects[live], orects))
-    return static, moving
+        c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+        rx, ry = p[live, 0] - q[:, 0], p[live, 1] - q[:, 1]
+        sizes = np.broadcast_to([obs.length, obs.width, ego.length, ego.width], (int(live.sum()), 4))
+        pair = np.column_stack([c * rx + s * ry, -s * rx + c * ry, p[live, 2] - q[:, 2], sizes])
+        moving[live] = np.minimum(moving[live], np.maximum(signed_distance(pair), 0.0))
+    return moving
+
+
+def _min_static_clearance(geo: _StaticGeometry, p: np.ndarray, batch: int = 64) -> float:
+    """The exact smallest footprint distance to the static map over poses (K, 4), computing exact
+    distances only where the distance grid's lower bound could still beat the best one found.
+
+    The footprint lies in its covering discs, and a grid node's distance minus half a cell diagonal
+    bounds the distance near it (1-Lipschitz), so ``min_i sd(disc_i) - slack - radius`` is a lower bound.
+    """
+    corners = rectangle_corners(p[:, 0], p[:, 1], p[:, 2], geo.length, geo.width)
+    best = float(np.min(_edge_distance(geo, corners)))
+    if not geo.regions:
+        return best
+    lower = np.full(p.shape[0], np.inf)
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    for region in geo.regions:
+        grid = geo.grid_for(region)
+        nx, ny = grid.sd.shape
+        slack = grid.h * math.sqrt(0.5)
+        for off in geo.cover_offsets:
+            sd, ok = _lookup(grid, p[:, 0] + c * off, p[:, 1] + s * off, nx, ny)
+            lower = np.minimum(lower, np.where(ok, sd - slack - geo.cover_radius, -np.inf))
+    order = np.argsort(lower)
+    for start in range(0, order.size, batch):
+        idx = order[start : start + batch]
+        if lower[idx[0]] >= best:
+            break
+        rects = _rect_polygons(corners[idx])
+        best = min(best, float(np.min(geo.region_distances(rects))))
+    return max(best, 0.0)
 
 
 # ----------------------------------------------------------------------------- trajectories
@@ -460,11 +505,10 @@ def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float 
         seg = int(np.clip(np.searchsorted(tr.t, p[i, 3], side="right") - 1, 0, tr.n - 2))
         first = {"index": i, "segment": seg, "t": float(p[i, 3]), "x": float(p[i, 0]), "y": float(p[i, 1]),
                  "theta": float(p[i, 2]), "what": what}
-    static, moving = _clearances(scenario, p, include_moving)
     return CollisionReport(
         collision_free=first is None,
         first_collision=first,
-        min_clearance_static=float(static.min()),
-        min_clearance_moving=float(moving.min()),
+        min_clearance_static=_min_static_clearance(_static(scenario), p),
+        min_clearance_moving=float(_moving_distances(scenario, p, include_moving).min()),
         n_checked=int(p.shape[0]),
     )
