@@ -73,7 +73,9 @@ class Outcome:
 
 Sink = Callable[[Outcome], None]
 
-# a worker process stops taking runs after its first Ctrl-C
+# a worker process of run_processes stops taking runs after its first Ctrl-C (a long-lived Dask
+# worker does not: the next sweep must find it working)
+_POOL_WORKER = False
 _STOPPED = False
 
 
@@ -103,7 +105,7 @@ def execute(spec: RunSpec) -> Outcome | None:
             if spec.keep_field and result.field is not None:
                 blob = field_to_bytes(result.field)
     except KeyboardInterrupt:
-        _STOPPED = _in_worker_process()
+        _STOPPED = _POOL_WORKER
         record = records.failed_record(name, spec.method, spec.seed,
                                        f"interrupted (Ctrl-C) after {time.perf_counter() - t0:.2f} s",
                                        status=records.INTERRUPTED_STATUS)
@@ -112,10 +114,6 @@ def execute(spec: RunSpec) -> Outcome | None:
     record["run_key"] = spec.key
     record["host"] = platform.node()
     return Outcome(spec.index, record, trace, blob, _dask_worker())
-
-
-def _in_worker_process() -> bool:
-    return multiprocessing.parent_process() is not None
 
 
 def _dask_worker() -> str | None:
@@ -190,8 +188,10 @@ def run_serial(specs: Sequence[RunSpec], sink: Sink) -> bool:
 # ----------------------------------------------------------------------------- worker processes
 def _worker_init(threads: int) -> None:
     """Worker start: torch threads, and a SIGINT outside a run only stops the worker taking runs."""
+    global _POOL_WORKER
     from field.threads import set_torch_threads
 
+    _POOL_WORKER = True
     os.environ["OMP_NUM_THREADS"] = str(threads)
     set_torch_threads(threads)
 

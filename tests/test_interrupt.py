@@ -126,18 +126,21 @@ sys.exit(main(argv))
 """
 
 
-def _interrupt_in(phase: str, args: list[str], timeout: float = 120.0) -> tuple[int, str, float, float]:
-    """Run compare.run, SIGINT it when ``phase`` starts; (exit code, stderr, seconds until the phase
-    ended by an exception (inf if it returned), seconds until the process ended)."""
+def _interrupt_in(phase: str, args: list[str], timeout: float = 120.0, delay: float = 0.0,
+                  session: bool = False) -> tuple[int, str, float, float, int]:
+    """Run compare.run, SIGINT it (``delay`` s) after ``phase`` starts; (exit code, stderr, seconds
+    until the phase ended by an exception (inf if it returned), seconds until the process ended, pid).
+    session: start it in its own session (process group = its pid), the SIGINT to it alone."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-c", _CHILD, phase, *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=session)
     lines = []
     try:
         for line in proc.stderr:
             lines.append(line)
             if line.startswith("PHASE STARTED"):
                 break
+        time.sleep(delay)
         sent = time.monotonic()
         proc.send_signal(signal.SIGINT)
         _, rest = proc.communicate(timeout=timeout)
@@ -148,7 +151,7 @@ def _interrupt_in(phase: str, args: list[str], timeout: float = 120.0) -> tuple[
     err = "".join(lines) + rest
     ends = [x.split() for x in err.splitlines() if x.startswith("PHASE ENDED")]
     stop = float(ends[0][3]) - sent if ends and ends[0][2] != "returned" else float("inf")
-    return proc.returncode, err, stop, ended
+    return proc.returncode, err, stop, ended, proc.pid
 
 
 def _check_interrupted_outputs(out, finished: list[str], interrupted: str) -> None:
@@ -171,7 +174,7 @@ QUICK = ["--scenario", "crossing", "--seeds", "1", "--n-poses", "40"]
 
 def test_sigint_during_the_ipopt_solve_stops_it_and_records_the_run(tmp_path):
     # a long solve: a tolerance IPOPT never reaches and a large iteration budget
-    code, err, stop_s, end_s = _interrupt_in(
+    code, err, stop_s, end_s, _ = _interrupt_in(
         "formulations.ipopt:solve",
         [*QUICK, "--methods", "adam,ipopt", "--set", "adam.iterations=30", "--set", "ipopt.max_iter=100000",
          "--set", "ipopt.tol=1e-14", "--set", "ipopt.acceptable_tol=1e-14", "--out", str(tmp_path)])
@@ -191,7 +194,8 @@ def test_sigint_during_the_ipopt_solve_stops_it_and_records_the_run(tmp_path):
     ("dnfomp_nlp.planners_adam:solve", "adam", ["--set", "adam.iterations=100000"]),
 ])
 def test_sigint_in_every_phase_of_a_run(tmp_path, phase, method, extra):
-    code, err, stop_s, _ = _interrupt_in(phase, [*QUICK, "--methods", method, *extra, "--out", str(tmp_path)])
+    args = [*QUICK, "--methods", method, *extra, "--out", str(tmp_path)]
+    code, err, stop_s, *_ = _interrupt_in(phase, args)
     assert code == 130, err
     assert stop_s < 2.0, f"{phase} went on for {stop_s:.2f} s after SIGINT"
     _check_interrupted_outputs(tmp_path, [], method)
@@ -199,8 +203,39 @@ def test_sigint_in_every_phase_of_a_run(tmp_path, phase, method, extra):
 
 @pytest.mark.slow
 def test_sigint_before_any_run_exits_130_and_records_nothing(tmp_path):
-    code, err, stop_s, _ = _interrupt_in("dnfomp_nlp.astar:astar_trajectory",
+    code, err, stop_s, *_ = _interrupt_in("dnfomp_nlp.astar:astar_trajectory",
                                          [*QUICK, "--methods", "adam", "--out", str(tmp_path)])
     assert code == 130 and "before any run" in err, err
     assert stop_s < 2.0
     assert not (tmp_path / "results.json").exists() and not (tmp_path / "runs.jsonl").exists()
+
+
+def _group_gone(pgid: int, within_s: float) -> bool:
+    """Whether the process group ``pgid`` empties within ``within_s`` (it is killed if it does not)."""
+    end = time.monotonic() + within_s
+    while time.monotonic() < end:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.2)
+    os.killpg(pgid, signal.SIGKILL)
+    return False
+
+
+@pytest.mark.slow
+def test_sigint_stops_a_sweep_on_worker_processes(tmp_path):
+    # the SIGINT goes to the main process only (as from `kill -INT`): it forwards it to its workers
+    code, err, _, end_s, pid = _interrupt_in(
+        "compare.sweep:run_processes",
+        [*QUICK, "--seeds", "3", "--methods", "adam", "--set", "adam.iterations=100000", "--jobs", "2",
+         "--out", str(tmp_path)], delay=12.0, session=True)
+    assert code == 130, err
+    assert _group_gone(pid, within_s=10.0)  # no worker left behind (an exited one may linger as a zombie)
+    assert end_s < 20.0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["complete"] is False and doc["planned"] == 3
+    statuses = [r["status"] for r in doc["runs"]]
+    # the two runs in progress report themselves interrupted; the third never started: not recorded
+    assert statuses == ["interrupted", "interrupted"], statuses
+    assert all(r["jobs_on_host"] == 2 for r in doc["runs"])
