@@ -1,0 +1,154 @@
+"""Plan and replan times of the NLP planner, side by side with the paper's optimiser (issue 14 targets).
+
+For each built-in scenario and seed, in one process (one torch thread):
+
+- ``cold``: ``Planner.plan()`` with the configured field model (its timings: initial path, field
+  training or the cached map field, NLP build, solve, verification); a map field trained for the
+  first time on a map is reported apart as a one-off (``map_field_one_off``) and excluded from
+  ``cold total``;
+- ``adam``: ``dnfomp_nlp.plan(..., "adam")`` from the same initial path, for the speed ratio and the
+  cost ratio (``trajectory_cost``, the same for every method);
+- replans, each from the cold plan's state: the moving car's schedule shifted by -0.5 and +0.5 s
+  (``replan(moving_obstacles=...)``), and the start advanced 1 s along the plan
+  (``replan(t0=1.0)``); each replan's wall time (``timings["total"]``, verification included) and
+  verdict.
+
+    python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario]
+                                   [--out results/replan_bench.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+from dnfomp_nlp.planner import Planner
+from dnfomp_nlp.planning import plan
+from dnfomp_nlp.scenario import MovingObstacle, problem_from_scenario
+from dnfomp_nlp.scenarios import SCENARIOS
+from formulations.problem import trajectory_cost
+
+SHIFTS = (-0.5, 0.5)  # s, schedule shifts of the moving car
+ADVANCE = 1.0  # s, the start moved along the plan
+
+
+def shifted(obstacles, dt: float) -> tuple[MovingObstacle, ...]:
+    """Every obstacle's schedule ``dt`` s later (the same path)."""
+    return tuple(
+        MovingObstacle(o.length, o.width, o.t + dt, o.x, o.y, o.theta, o.existence) for o in obstacles
+    )
+
+
+def _cost(scenario, traj) -> float:
+    return trajectory_cost(traj.poses, problem_from_scenario(scenario, traj.n))
+
+
+def run(name: str, seed: int, field_model: str) -> dict:
+    scenario = SCENARIOS[name]()
+    planner = Planner(scenario, "ipopt", seed=seed, field_model=field_model)
+    cold = planner.plan()
+    state = planner._state
+    row = {
+        "scenario": name,
+        "seed": seed,
+        "field_model": field_model,
+        "cold_status": cold.status,
+        "cold_total_s": cold.timings["total"] - cold.timings.get("map_field_one_off", 0.0),
+        "map_field_one_off_s": cold.timings.get("map_field_one_off", 0.0),
+        "cold_timings": cold.timings,
+        "cold_cost": _cost(scenario, cold.trajectory),
+    }
+    adam = plan(scenario, "adam", seed=seed, initial=cold.initial)
+    row.update(
+        adam_status=adam.status,
+        adam_total_s=adam.timings["total"],
+        adam_cost=_cost(scenario, adam.trajectory),
+    )
+    replans = []
+    for kind, kwargs in [
+        *(("shift", {"moving_obstacles": shifted(scenario.moving_obstacles, d)}) for d in SHIFTS),
+        ("advance", {"t0": ADVANCE}),
+    ]:
+        planner.t0, planner.last, planner._state, planner.scenario = (
+            0.0,
+            cold,
+            state,
+            scenario,
+        )  # from the cold plan
+        r = planner.replan(**kwargs)
+        replans.append(
+            {
+                "kind": kind,
+                "status": r.status,
+                "total_s": r.timings["total"],
+                "iterations": r.iterations,
+                "rounds": r.rounds,
+                "timings": r.timings,
+            }
+        )
+    row["replans"] = replans
+    return row
+
+
+def _summary(rows: list[dict]) -> str:
+    lines = [
+        "| scenario | cold solved | cold total s (median) | one-off map field s | adam solved | adam s | "
+        "adam / cold time | cold / adam cost | replans verified | replan ms median | replan ms p95 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in dict.fromkeys(r["scenario"] for r in rows):
+        mine = [r for r in rows if r["scenario"] == name]
+        reps = [p for r in mine for p in r["replans"]]
+        ms = sorted(1e3 * p["total_s"] for p in reps)
+        p95 = ms[min(len(ms) - 1, round(0.95 * (len(ms) - 1)))]
+        cold = [r["cold_total_s"] for r in mine]
+        ratios = [r["adam_total_s"] / r["cold_total_s"] for r in mine]
+        costs = [r["cold_cost"] / r["adam_cost"] for r in mine]
+        n = len(mine)
+        cold_ok = sum(r["cold_status"] == "solved" for r in mine)
+        adam_ok = sum(r["adam_status"] == "solved" for r in mine)
+        one_off = max(r["map_field_one_off_s"] for r in mine)
+        adam_s = statistics.median(r["adam_total_s"] for r in mine)
+        rep_ok = sum(p["status"] == "solved" for p in reps)
+        lines.append(
+            f"| {name} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} | {adam_ok}/{n} | "
+            f"{adam_s:.2f} | "
+            f"{statistics.median(ratios):.1f}x | {statistics.median(costs):.3f} | {rep_ok}/{len(reps)} | "
+            f"{statistics.median(ms):.0f} | {p95:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--scenarios", default=",".join(SCENARIOS))
+    p.add_argument("--field-model", default="factored", choices=("factored", "scenario"))
+    p.add_argument("--out", type=Path, default=Path("results/replan_bench.json"))
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    rows = []
+    for name in args.scenarios.split(","):
+        for seed in range(args.seeds):
+            rows.append(run(name, seed, args.field_model))
+            r = rows[-1]
+            print(
+                json.dumps(
+                    {k: r[k] for k in ("scenario", "seed", "cold_status", "cold_total_s", "adam_total_s")}
+                    | {"replans": [(q["kind"], q["status"], round(1e3 * q["total_s"])) for q in r["replans"]]}
+                ),
+                flush=True,
+            )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(rows, indent=1, default=float))
+    print(_summary(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
