@@ -563,14 +563,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         folders = [_folder(args.out, group, len(groups)) for group in groups]
         for folder in folders:
             records.check_writable(folder)
-        sweep_plan = plan_sweep(groups, s)
         if s.dask:
             client = sweep.connect(s.dask)
+        sweep_plan = plan_sweep(groups, s)  # the A* starts: a scenario without a route is bad input
     except (ValueError, TypeError, OSError, MemoryError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        _close(client)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted before any run", file=sys.stderr)
+        _close(client)
         return 130
     try:
         return run(args, argv, s, groups, folders, sweep_plan, client)
@@ -579,8 +581,12 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     finally:
-        if client is not None:
-            client.close()
+        _close(client)
+
+
+def _close(client) -> None:
+    if client is not None:
+        client.close()
 
 
 def _one_line(err: BaseException) -> str:

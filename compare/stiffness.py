@@ -98,8 +98,8 @@ def _recorded_scenario(data: dict, run: dict) -> dict | None:
     if isinstance(scenarios, dict) and isinstance(scenarios.get(run.get("scenario")), dict):
         return scenarios[run["scenario"]]
     single = data.get("scenario")
-    if isinstance(single, dict) and single.get("name") == run.get("scenario"):
-        return single
+    if isinstance(single, dict) and run.get("scenario") in (None, single.get("name")):
+        return single  # a run that does not name its scenario: the file's only one
     return None
 
 
@@ -127,7 +127,7 @@ def resolve_plan(args) -> tuple[object, object, str]:
         raise UsageError(f"--plan {args.plan}: the scenario {run.get('scenario')!r} of the chosen run is not "
                          "in the file; give it with --scenario")
     scenario = _scenario(args.scenario, recorded)
-    if scenario.name != run.get("scenario"):
+    if run.get("scenario") not in (None, scenario.name):
         raise UsageError(f"the chosen run was planned on {run.get('scenario')!r}, not on --scenario "
                          f"{scenario.name!r}: a plan is only driven on its own scenario")
     try:

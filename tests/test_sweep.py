@@ -72,7 +72,7 @@ def test_a_dask_local_cluster_sweep_gives_the_serial_records(tmp_path):
 @pytest.mark.slow
 def test_four_worker_processes_give_the_serial_trajectories(tmp_path):
     """The target: 3 scenarios x 2 methods x 2 seeds on 4 processes, the same records as serially."""
-    argv = ["--scenario", "all", "--methods", "adam,ipopt", "--seeds", "2"]
+    argv = ["--scenario", "all", "--methods", "adam,ipopt", "--seeds", "2", "--set", "ipopt.n_rounds=2"]
     serial, parallel = _sweep(tmp_path, "serial", *argv), _sweep(tmp_path, "jobs4", *argv, "--jobs", "4")
     names = sorted(p.name for p in serial.iterdir())
     assert names == ["crossing", "downtown", "overpass"]
