@@ -54,8 +54,7 @@ SCENARIO_SUFFIXES = (".json", ".xml")
 DEFAULT_SEEDS = 5
 DEFAULT_N_POSES = 100
 QUICK_N_POSES = 40
-#: plausible bounds of --n-poses (the NLP grows with it; 5000 ran 96 s before failing)
-N_POSES_RANGE = (3, 1000)
+MIN_POSES = 3
 MAX_JOBS = 256
 #: --quick: smaller iteration budgets, applied to every option of that name in the method's config
 #: tree (the applied options are printed and recorded in experiment.json)
@@ -115,6 +114,7 @@ def parse_methods(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from dnfomp_nlp.planning import MAX_POSES
     from dnfomp_nlp.scenarios import SCENARIOS
 
     scenario_names = [*SCENARIOS, *SPECIAL_SCENARIOS]
@@ -141,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drive", action="store_true",
                    help="also drive every plan in the kinematic simulation (drive metrics, Fig. 4 plot)")
     p.add_argument("--n-poses", type=int, default=None,
-                   help=f"poses per trajectory, {N_POSES_RANGE[0]}..{N_POSES_RANGE[1]} (default "
+                   help=f"poses per trajectory, {MIN_POSES}..{MAX_POSES} (default "
                         f"{DEFAULT_N_POSES}; {QUICK_N_POSES} with --quick)")
     p.add_argument("--set", dest="settings", action="append", default=[], metavar="METHOD.PATH=VALUE",
                    help="a method config option, e.g. --set ipopt.max_iter=100 (repeatable); the value "
@@ -196,7 +196,7 @@ def _bounded_int(name: str, value: int, lo: int, hi: int) -> int:
 
 def resolve_settings(args: argparse.Namespace) -> Settings:
     """Validated settings from the parsed arguments; ValueError / TypeError naming the bad input."""
-    from dnfomp_nlp.planning import make_config
+    from dnfomp_nlp.planning import MAX_POSES, make_config  # plan()'s own bound on the poses
     from field.threads import default_torch_threads
 
     methods = parse_methods(args.methods)
@@ -207,7 +207,7 @@ def resolve_settings(args: argparse.Namespace) -> Settings:
     n_poses = args.n_poses
     if n_poses is None:
         n_poses = QUICK_N_POSES if args.quick else DEFAULT_N_POSES
-    _bounded_int("--n-poses", n_poses, *N_POSES_RANGE)
+    _bounded_int("--n-poses", n_poses, MIN_POSES, MAX_POSES)
     jobs = _bounded_int("--jobs", args.jobs, 1, MAX_JOBS)
     if args.dask is not None and jobs != 1:
         raise ValueError("--jobs and --dask exclude each other (the cluster's workers set the parallelism)")

@@ -63,7 +63,8 @@ def _bad(argv, capsys, out, needle: str) -> None:
     (["--set", "ipopt.weights=1"], "weights"),
     (["--set", "ipopt.tol=nan"], "tol"),
     (["--set", "ipopt.no_such_option=1"], "no_such_option"),
-    (["--set", "ipopt.activation=banana"], "activation"),
+    (["--set", "ipopt.field.activation=banana"], "activation"),
+    (["--set", "ipopt.activation=relu"], "ambiguous"),  # a leaf name two subtrees share
     (["--set", "ipopt.velocity=fast"], "velocity"),
 ])
 def test_bad_options_and_sizes(argv, needle, capsys, tmp_path):
