@@ -118,6 +118,8 @@ def test_bad_arguments_are_errors(lane1):
         ks_states(plan.poses, sc)
     with pytest.raises(ValueError, match="time grid"):
         ks_states(plan, dataclasses.replace(sc, time_step=None))
+    with pytest.raises(ValueError, match="more than 3000 time steps"):
+        ks_states(straight(10.0, 80.0, 400.0), sc)
     with pytest.raises(ValueError, match="cost_function"):
         write_solution(plan, lane1, "/tmp", cost_function="XX9")
 

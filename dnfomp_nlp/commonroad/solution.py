@@ -48,6 +48,7 @@ HEADING_WEIGHT = 10.0  # m^2 per rad^2: 0.1 rad off counts like 0.32 m off
 INPUT_WEIGHT = 1e-3  # on steering rate (rad/s)^2 and acceleration (m/s^2)^2 / 100, per step
 SMOOTH_WEIGHT = 1e-2  # on the change of steering rate and acceleration between steps
 GOAL_SNAP = 0.5  # m (and rad): a plan ending this close to the goal region is pulled into it
+MAX_STEPS = 3000  # time steps a conversion accepts (300 s at CommonRoad's usual 0.1 s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -350,6 +351,11 @@ def ks_states(
         raise ValueError(f"initial_time_step must be an integer >= 0, got {initial_time_step!r}")
     p = vehicle_parameters(vt)
     lim = _Limits.of(p)
+    if trajectory.duration / float(step) > MAX_STEPS:
+        raise ValueError(
+            f"the plan lasts {trajectory.duration:.1f} s, more than {MAX_STEPS} time steps of {step} s: "
+            "not a CommonRoad trajectory (a plan timed from a near-zero speed?)"
+        )
     k_steps, ref = _grid_reference(trajectory, float(step))
 
     st = scenario.start
