@@ -88,7 +88,7 @@ class InitialPathConfig:
     clearance: float = 0.5
     clearance_cost: float = 1.0
     disc_overhang: float = 0.1
-    heuristic_weight: float = 1.5
+    heuristic_weight: float = 2.0
     steer_cost: float = 0.05
     change_cost: float = 0.1
     reverse_cost: float = 2.0

@@ -239,7 +239,7 @@ def heading_disagreement(traj, start_heading: float, goal_heading: float, span: 
     return float(dev_start), float(dev_goal)
 
 
-def _dead_end_ahead(point: _RoadPoint, direction: float, road_x, road_y, bounds) -> bool:
+def _dead_end_ahead(point: _RoadPoint, direction: float, road_x, road_y) -> bool:
     """True when driving ``direction`` from ``point`` meets the map edge before a crossing road."""
     crossing = np.array(road_y if point.vertical else road_x)
     ahead = (crossing - point.along) * direction
@@ -314,8 +314,10 @@ def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
         behind = float(np.dot(b.xy() - a.xy(), a.unit() * dir_a))
         if not (40.0 <= straight <= 200.0 and behind < -0.5 * straight):
             return None
-        if _dead_end_ahead(a, dir_a, road_x, road_y, bounds):
-            return None  # only a U-turn in the road would get out: not what this case is about
+        # neither leaving towards a dead end at the map edge nor arriving out of one: only a U-turn
+        # in the road would do there, not what this case is about
+        if _dead_end_ahead(a, dir_a, road_x, road_y) or _dead_end_ahead(b, -dir_b, road_x, road_y):
+            return None
     else:
         manhattan = float(np.sum(np.abs(b.xy() - a.xy())))
         if straight > 350.0 or manhattan < 250.0:
@@ -390,14 +392,16 @@ def random_city(seed: int, hard: bool = False) -> Scenario:
     never a turn back). ``hard=True``: the goal lies behind the start (40-200 m away, more behind it
     than beside it) with a random lane direction, so the route must turn around (at an
     intersection, around a block); the heading-aware path is 100-500 m; the start never faces a
-    dead end at the map edge.
+    dead end at the map edge, and the goal is never reached out of one.
 
     The car drives straight through an intersection in the middle part of the heading-aware path
     (random direction, 5-12 m/s), timed to be there when the ego driving that path at the desired
     speed is, so that path collides, while the same path at 0.6x, 0.75x or 1.3x the speed is
     collision-free; in the default mode the same holds for the grid A* route. Draws that miss these
     properties are redrawn from seeds derived from ``seed``; the result depends only on ``seed``
-    and ``hard``. Name: ``random_city_<seed>`` or ``random_city_hard_<seed>``.
+    and ``hard`` (and on the code: the routes decide which draws pass and when the car comes, so a
+    change to ``initial_trajectory`` can change the maps). Name: ``random_city_<seed>`` or
+    ``random_city_hard_<seed>``.
     """
     seed = _check_seed(seed)
     if not isinstance(hard, (bool, np.bool_)):

@@ -1,8 +1,9 @@
 """Timings and success of the heading-aware initial path (``dnfomp_nlp.initial_path``) on maps.
 
-    python scripts/bench_initial_path.py                          # built-ins, random_city 0-49 (+ hard)
+    python scripts/bench_initial_path.py          # built-ins, traffic cases, random_city 0-49 (+ hard)
     python scripts/bench_initial_path.py --sets default500,hard500  # maps nobody tuned for (500-549)
     python scripts/bench_initial_path.py --sets default --seeds 0-9 --repeat 5 --json out.json
+    python scripts/bench_initial_path.py --sets commonroad --commonroad-dir DIR   # CommonRoad .xml files
 
 Single process, single thread. Per map: ``cold`` is the first call on a new Scenario object (a copy
 through ``to_dict`` / ``from_dict``; it builds the static distance grid, which the plan's
@@ -38,10 +39,12 @@ from dnfomp_nlp.initial_path import initial_trajectory  # noqa: E402
 from dnfomp_nlp.metrics import path_metrics  # noqa: E402
 from dnfomp_nlp.scenario import Scenario  # noqa: E402
 from dnfomp_nlp.scenarios import SCENARIOS, heading_disagreement, random_city  # noqa: E402
+from dnfomp_nlp.traffic import TRAFFIC_CASES  # noqa: E402
 from formulations import terms  # noqa: E402
 from formulations.ops import NUMPY  # noqa: E402
 
-SETS = ("builtin", "default", "hard", "default500", "hard500")
+SETS = ("builtin", "traffic", "default", "hard", "default500", "hard500", "commonroad")
+DEFAULT_COMMONROAD = Path("/work/shared/scenarios/commonroad")
 TURN_BACK = math.radians(120.0)  # a start / goal disagreement above this is a turn back (a U-turn)
 
 
@@ -53,9 +56,18 @@ def parse_seeds(text: str) -> list[int]:
     return [int(v) for v in text.split(",")]
 
 
-def scenarios_for(name: str, seeds: list[int]):
+def scenarios_for(name: str, seeds: list[int], commonroad_dir: Path = DEFAULT_COMMONROAD):
+    if name == "commonroad":
+        from dnfomp_nlp.commonroad import load_commonroad
+
+        files = sorted(commonroad_dir.glob("*.xml"))
+        if not files:
+            raise SystemExit(f"no CommonRoad .xml files in {commonroad_dir} (--commonroad-dir)")
+        return [load_commonroad(f) for f in files]
     if name == "builtin":
         return [SCENARIOS[k]() for k in sorted(SCENARIOS)]
+    if name == "traffic":
+        return [TRAFFIC_CASES[k]() for k in sorted(TRAFFIC_CASES)]
     offset = 500 if name.endswith("500") else 0
     hard = name.startswith("hard")
     return [random_city(s + offset, hard=hard) for s in seeds]
@@ -139,22 +151,26 @@ def summary(records: list[dict], method: str) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--sets", default="builtin,default,hard", help=f"comma list of {', '.join(SETS)}")
+    p.add_argument("--sets", default="builtin,traffic,default,hard", help=f"comma list of {', '.join(SETS)}")
     p.add_argument("--seeds", default="0-49", help="seeds of the random sets (500 is added for *500)")
     p.add_argument("--repeat", type=int, default=3, help="warm calls per map (median)")
     p.add_argument("--n-poses", type=int, default=100)
     p.add_argument("--json", type=Path, default=None, help="write every record and the summaries here")
+    p.add_argument("--commonroad-dir", type=Path, default=DEFAULT_COMMONROAD,
+                   help="CommonRoad .xml files for the 'commonroad' set")
     args = p.parse_args(argv)
     sets = args.sets.split(",")
     bad = [s for s in sets if s not in SETS]
     if bad:
         p.error(f"unknown sets {bad}; known: {', '.join(SETS)}")
     seeds = parse_seeds(args.seeds)
-    out = {"settings": vars(args) | {"json": str(args.json)}, "sets": {}}
+    out = {"settings": vars(args) | {"json": str(args.json), "commonroad_dir": str(args.commonroad_dir)},
+           "sets": {}}
     print(f"{'set':11s} {'method':8s} {'ok':>7s} {'static':>7s} {'curv':>5s} {'back':>5s} "
           f"{'warm med':>9s} {'warm p95':>9s} {'cold med':>9s} {'cold p95':>9s} {'spline k':>8s}")
     for name in sets:
-        records = [run_one(sc, args.repeat, args.n_poses) for sc in scenarios_for(name, seeds)]
+        maps = scenarios_for(name, seeds, args.commonroad_dir)
+        records = [run_one(sc, args.repeat, args.n_poses) for sc in maps]
         out["sets"][name] = {"records": records}
         for method in ("initial", "astar"):
             s = summary(records, method)

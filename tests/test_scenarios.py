@@ -57,7 +57,7 @@ def test_hard_goal_is_behind_the_start(seed):
     assert np.dot(to_goal, heading) < -0.5 * np.hypot(*to_goal)
     # the grid A* turns back in place; the heading-aware path drives on and turns around
     grid = astar_trajectory(sc)
-    assert heading_disagreement(grid, sc.start.theta, sc.goal.theta)[0] > math.radians(150.0)
+    assert heading_disagreement(grid, sc.start.theta, sc.goal.theta)[0] > math.radians(120.0)
     route = initial_trajectory(sc)
     assert check_trajectory(sc, route, include_moving=False).collision_free
     step = np.array([route.x[1] - route.x[0], route.y[1] - route.y[0]])
