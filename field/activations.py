@@ -97,17 +97,23 @@ def softplus_activation(beta: float, name: str | None = None) -> Activation:
     )
 
 
-def smoothed(act: Activation, smooth_relu: float | None) -> Activation:
+#: beta of the softplus that replaces a ReLU when an export asks for ``smooth_relu=True``
+SMOOTH_RELU_BETA = 5.0
+
+
+def smoothed(act: Activation, smooth_relu: float | bool | None) -> Activation:
     """``act`` itself, or for a ReLU and a beta ``smooth_relu`` the softplus of that beta.
 
     The paper's networks are ReLU; IPOPT wants twice-differentiable functions, so an export may
     evaluate the trained ReLU weights with a softplus in place of each ReLU (issue 14, item 4).
+    ``True`` means :data:`SMOOTH_RELU_BETA`; ``None`` or ``False`` keep ``act``.
     """
-    if smooth_relu is None:
+    if smooth_relu is None or smooth_relu is False:
         return act
+    beta = SMOOTH_RELU_BETA if smooth_relu is True else float(smooth_relu)
     if act.name != "relu":
         raise ValueError(f"smooth_relu applies to ReLU networks only; this one uses {act.name!r}")
-    return softplus_activation(smooth_relu, name=f"relu~softplus(beta={float(smooth_relu):g})")
+    return softplus_activation(beta, name=f"relu~softplus(beta={beta:g})")
 
 
 def _tanh_derivs(a, order=2):

@@ -194,7 +194,7 @@ class _FieldJac(_Base):
 class _FieldValue(_Base):
     """P (d x k) -> logits (1 x k), float64 from frozen weights."""
 
-    def __init__(self, name, ev, k, opts=None, smooth_relu: float | None = None):
+    def __init__(self, name, ev, k, opts=None, smooth_relu: float | bool | None = None):
         dense, d = ca.Sparsity.dense, ev.ff.n_in
         self.smooth_relu = smooth_relu  # refresh_casadi freezes new weights the same way
         super().__init__(name, ev, k, [dense(d, k)], [dense(1, k)], opts)
@@ -229,7 +229,9 @@ def _pin(obj) -> None:
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
-def _fast_function(ff: FrozenField | FrozenNetwork, k: int, name: str, smooth_relu: float | None = None):
+def _fast_function(
+    ff: FrozenField | FrozenNetwork, k: int, name: str, smooth_relu: float | bool | None = None
+):
     cb = _FieldValue(name, CachedEvaluator(ff), k, smooth_relu=smooth_relu)
     _pin(cb)
     return cb
@@ -249,7 +251,7 @@ def function_name(model: CollisionField | FieldNetwork) -> str:
 
 
 def to_casadi(
-    model: CollisionField | FieldNetwork, k: int, form: str = "fast", smooth_relu: float | None = None
+    model: CollisionField | FieldNetwork, k: int, form: str = "fast", smooth_relu: float | bool | None = None
 ) -> ca.Function:
     """CasADi function ``P (d x k) -> logits (1 x k)`` from a snapshot of the model's weights.
 
@@ -259,7 +261,7 @@ def to_casadi(
         k: number of poses (columns) per call; fixed because the sparsity patterns depend on it.
         form: "fast" (batched float64 callbacks, exact Jacobian and Hessian) or "plain" (MX graph).
         smooth_relu: for a ReLU network, evaluate softplus of this beta (1 / units of the
-            pre-activation) in place of each ReLU; None exports the trained activation.
+            pre-activation) in place of each ReLU (True: beta 5); None exports the trained activation.
     """
     if form not in FORMS:
         raise ValueError(f"unknown form {form!r}; choose one of {sorted(FORMS)}")
@@ -322,7 +324,7 @@ def _random_poses(model: CollisionField | FieldNetwork, n: int, seed: int) -> np
     return lo + (hi - lo) * rng.random((n, lo.size))
 
 
-def torch_reference(model: CollisionField | FieldNetwork, smooth_relu: float | None = None):
+def torch_reference(model: CollisionField | FieldNetwork, smooth_relu: float | bool | None = None):
     """A float64 copy of ``model`` in eval mode, with the export's activation substitution."""
     ref = copy.deepcopy(model).to(torch.float64).eval()
     ref.act = smoothed(ref.act, smooth_relu)
@@ -360,7 +362,7 @@ def check_field_parity(
     seed: int = 0,
     tol: float = PARITY_TOL,
     functions: dict[str, ca.Function] | None = None,
-    smooth_relu: float | None = None,
+    smooth_relu: float | bool | None = None,
 ) -> dict[str, float]:
     """Compare torch (float64 copy, autograd) with the CasADi exports on random samples.
 

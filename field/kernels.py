@@ -106,7 +106,7 @@ def _f64(t) -> np.ndarray:
 
 
 def freeze(
-    model: CollisionField | FieldNetwork, smooth_relu: float | None = None
+    model: CollisionField | FieldNetwork, smooth_relu: float | bool | None = None
 ) -> FrozenField | FrozenNetwork:
     """Copy the model's parameters into a float64 :class:`FrozenField` / :class:`FrozenNetwork`.
 

@@ -62,7 +62,8 @@ class MapTrainConfig:
 
     Attributes:
         encoding: "grid" (B-spline feature grid, default) or "fourier" (global MLP).
-        spacing, channels: grid control-point spacing and channels per point.
+        spacing, channels: grid control-point spacing and channels per point; grid_init_std: standard
+            deviation of the initial control values.
         fourier_features, fourier_scale: for "fourier" (scale in 1 / normalised unit; the
             normalised map is [-1, 1] across).
         theta_harmonics: harmonics of theta; theta_period: pi (a footprint symmetric under a half
@@ -74,10 +75,16 @@ class MapTrainConfig:
         boundary_fraction, boundary_sigma, boundary_sigma_theta: share of each batch drawn around
             boundary-pool points and their noise.
         hard_fraction, hard_capacity: hard-example replay (share of the batch, buffer size).
-        n_boundary_set, n_uniform_set: sizes of the two parts of the training set.
-        pool_size, pool_sigma, pool_sigma_theta, pool_bisections: the boundary pool's uniform poses,
-            partner offsets and bisection steps (the boundary is located to pool_sigma / 2^bisections).
-        pos_weight: BCE weight of colliding poses.
+        n_boundary_set, n_uniform_set, uniform_per_m2: sizes of the two parts of the training set
+            (the uniform part at least uniform_per_m2 per m^2: on the 2.3 km x 120 m DEU_A9 map a
+            fixed 400k uniform poses left deep collision areas under-trained, 1.8 % missed
+            collisions overall, against 0.14 % with 1.5 M).
+        pool_size, pool_per_m2, pool_sigma, pool_sigma_theta, pool_bisections: the boundary pool's
+            uniform poses (at least pool_size, and pool_per_m2 per m^2 of the bounds), partner offsets
+            and bisection steps (the boundary is located to pool_sigma / 2^bisections).
+        pos_weight: BCE weight of colliding poses (2: fewer missed collisions for a few more false
+            alarms; on crossing it took the missed collisions within 1 m of the boundary from 3.0 %
+            to 2.4 %, and beyond 0.1 m of it from 0.7 % to 0.3 %).
         n_heldout, n_heldout_boundary: uniform and near-boundary held-out poses of the report
             (:func:`evaluate_map_field`); band: the report's near-boundary band, m.
         seed: seed of everything (weights, sampling, held-out set).
@@ -86,6 +93,7 @@ class MapTrainConfig:
     encoding: str = "grid"
     spacing: float = 1.0
     channels: int = 8
+    grid_init_std: float = 0.1
     fourier_features: int = 128
     fourier_scale: float = 64.0
     theta_harmonics: int = 4
@@ -104,11 +112,13 @@ class MapTrainConfig:
     hard_capacity: int = 50_000
     n_boundary_set: int = 600_000
     n_uniform_set: int = 400_000
+    uniform_per_m2: float = 5.0
     pool_size: int = 400_000
+    pool_per_m2: float = 4.5
     pool_sigma: float = 1.0
     pool_sigma_theta: float = 0.3
     pool_bisections: int = 6
-    pos_weight: float = 1.0
+    pos_weight: float = 2.0
     n_heldout: int = 50_000
     n_heldout_boundary: int = 20_000
     band: float = 1.0
@@ -146,6 +156,9 @@ class MapTrainConfig:
             "pool_sigma_theta",
             "pool_bisections",
             "n_heldout_boundary",
+            "grid_init_std",
+            "pool_per_m2",
+            "uniform_per_m2",
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"MapTrainConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -185,6 +198,7 @@ def build_map_field(bounds, config: MapTrainConfig, theta_period: float) -> MapF
             channels=c.channels,
             theta_harmonics=c.theta_harmonics,
             theta_period=theta_period,
+            init_std=c.grid_init_std,
             seed=c.seed,
         )
     else:
@@ -389,8 +403,11 @@ def train_map_field(
     wall, cpu = time.perf_counter(), time.process_time()
     period = cfg.theta_period if cfg.theta_period is not None else _detect_period(label, bounds, rng)
     model = build_map_field(bounds, cfg, period)
+    area = (bounds[2] - bounds[0]) * (bounds[3] - bounds[1])
+    n_pool = max(cfg.pool_size, round(cfg.pool_per_m2 * area))
+    n_uniform = max(cfg.n_uniform_set, round(cfg.uniform_per_m2 * area))
     pool = boundary_pool(
-        label, bounds, cfg.pool_size, cfg.pool_sigma, cfg.pool_sigma_theta, cfg.pool_bisections, rng
+        label, bounds, n_pool, cfg.pool_sigma, cfg.pool_sigma_theta, cfg.pool_bisections, rng
     )
     pool_seconds = time.perf_counter() - wall
     noise = np.array([cfg.boundary_sigma, cfg.boundary_sigma, cfg.boundary_sigma_theta])
@@ -402,7 +419,7 @@ def train_map_field(
     )
     xs = _clip_to(
         bounds,
-        np.concatenate([p for p in (xb, uniform_poses(bounds, cfg.n_uniform_set, rng)) if p is not None]),
+        np.concatenate([p for p in (xb, uniform_poses(bounds, n_uniform, rng)) if p is not None]),
     )
     ys = label(xs)
     data_x, data_y = torch.from_numpy(xs).float(), torch.from_numpy(ys).float()

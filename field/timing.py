@@ -23,7 +23,12 @@ def _cpu_ms(fn, arg) -> float:
 
 
 def time_export(
-    model, k: int, form: str = "fast", repeats: int = 20, seed: int = 0, smooth_relu: float | None = None
+    model,
+    k: int,
+    form: str = "fast",
+    repeats: int = 20,
+    seed: int = 0,
+    smooth_relu: float | bool | None = None,
 ) -> dict[str, float]:
     """Median CPU ms per call: ``value``, ``jacobian``, ``hessian``, ``hessian_after_jacobian``.
 

@@ -144,3 +144,22 @@ def test_parity_static_field_and_zero_t_derivative():
     field.check_field_parity(model, n=80, k=40)
     _, grad, hess = evaluate(freeze(model), _pose_matrix(20).T, order=2)
     assert np.all(grad[:, 3] == 0) and np.all(hess[:, 3, :] == 0) and np.all(hess[:, :, 3] == 0)
+
+
+def test_smooth_relu_export_of_the_per_plan_field_and_its_refresh():
+    model = _model("relu")
+    report = field.check_field_parity(model, n=80, k=40, smooth_relu=5.0)
+    assert report["max"] <= 1e-9
+    assert field.check_field_parity(model, n=40, k=40, smooth_relu=True)["max"] <= 1e-9  # True: beta 5
+    p0 = _pose_matrix(40)
+    smooth = field.to_casadi(model, 40, "fast", smooth_relu=5.0)
+    plain = field.to_casadi(model, 40, "plain", smooth_relu=5.0)
+    np.testing.assert_allclose(np.asarray(smooth(p0)), np.asarray(plain(p0)), atol=1e-12)
+    relu = np.asarray(field.to_casadi(model, 40, "fast")(p0))
+    assert np.max(np.abs(np.asarray(smooth(p0)) - relu)) > 1e-4
+    with torch.no_grad():
+        model.out.bias.add_(1.0)
+    field.refresh_casadi(smooth, model)  # new weights, same substitution
+    field.check_field_parity(model, n=40, k=40, smooth_relu=5.0, functions={"fast": smooth})
+    with pytest.raises(ValueError, match="ReLU"):
+        field.to_casadi(_model("tanh"), 10, smooth_relu=5.0)

@@ -45,7 +45,7 @@ def _label_asymmetric(poses):
 
 
 SMALL = dict(
-    steps=400,
+    steps=800,
     batch=1024,
     n_boundary_set=60_000,
     n_uniform_set=40_000,
