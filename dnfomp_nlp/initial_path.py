@@ -283,7 +283,9 @@ class _Clearance:
     """Signed distance (m) to everything the footprint must avoid, on geometry's node grid, and the
     disc cover of the car."""
 
-    def __init__(self, scenario, overhang: float) -> None:
+    def __init__(self, scenario, overhang: float, ref_shift: float = 0.0) -> None:
+        """``ref_shift`` (m): how far the footprint centre lies ahead of the planned reference point
+        (the rear axle); the disc offsets are measured from the reference point."""
         from dnfomp_nlp.geometry import _static  # the prepared grids the exact test uses
 
         geo = _static(scenario)
@@ -313,7 +315,7 @@ class _Clearance:
         # n discs along the long axis whose radius reaches past the sides by at most ``overhang``
         half_span = math.sqrt((0.5 * width + overhang) ** 2 - (0.5 * width) ** 2)
         n = max(1, math.ceil(0.5 * length / half_span))
-        self.offsets = (np.arange(n) + 0.5) * length / n - 0.5 * length
+        self.offsets = (np.arange(n) + 0.5) * length / n - 0.5 * length + ref_shift
         self.radius = math.hypot(0.5 * length / n, 0.5 * width)
         self.half_width = 0.5 * width
 
@@ -424,8 +426,8 @@ def _lattice_heuristic(clear: _Clearance, goal, radius: float, cell: float) -> _
     """Cost (m) to reach the goal pose from each lattice state, driving forward with turns of
     radius ``radius`` (m): from heading k a state moves one cell straight on or along a 45 degree
     arc to heading k +- 1 (the arc's end rounded to a cell). A state is free when three points
-    on the car's axis keep half the car's width, less a quarter cell, from the map (distances at
-    the nearest node of the distance grid).
+    on the car's axis (its end discs' centres and their middle) keep half the car's width, less a
+    quarter cell, from the map (distances at the nearest node of the distance grid).
 
     One Dijkstra from the goal state on the reversed lattice (scipy). This is what the position
     grid cannot tell: a car facing away from the goal must first find room to turn."""
@@ -433,7 +435,8 @@ def _lattice_heuristic(clear: _Clearance, goal, radius: float, cell: float) -> _
     cell = stride * clear.h  # lattice cells on distance-grid nodes: lookups become slices
     sd = clear.sd
     nx, ny = (sd.shape[0] - 1) // stride + 1, (sd.shape[1] - 1) // stride + 1
-    pad = int(math.ceil(clear.offsets[-1] / clear.h)) + 1
+    axis = (float(clear.offsets[0]), float(clear.offsets.mean()), float(clear.offsets[-1]))
+    pad = int(math.ceil(max(abs(v) for v in axis) / clear.h)) + 1
     sdp = np.pad(sd, pad, constant_values=-1.0)
     need = clear.half_width - 0.25 * cell
     # heading-major layout, state (k, i, j) -> (k * nx + i) * ny + j: every heading's plane is contiguous
@@ -441,7 +444,7 @@ def _lattice_heuristic(clear: _Clearance, goal, radius: float, cell: float) -> _
     for k in range(_LAT_DIRS):
         th = k * math.pi / 4
         ok = np.ones((nx, ny), dtype=bool)
-        for off in (-clear.offsets[-1], 0.0, clear.offsets[-1]):
+        for off in axis:
             si = pad + int(round(off * math.cos(th) / clear.h))
             sj = pad + int(round(off * math.sin(th) / clear.h))
             ok &= sdp[si:si + stride * nx:stride, sj:sj + stride * ny:stride] >= need
@@ -567,7 +570,7 @@ def _heuristic_fn(grid: _GridDistances, lattice: _Lattice | None, penalty: float
     return h_at
 
 
-def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice | None,
+def _search(scenario, ends, clear: _Clearance, grid: _GridDistances, lattice: _Lattice | None,
             cfg: InitialPathConfig, reverse: bool, margin: float, chord: float, budget: int,
             stats: dict | None = None):
     """Hybrid A* from the start to the goal pose: (start pose, segments) or raises _NoPath.
@@ -581,9 +584,7 @@ def _search(scenario, clear: _Clearance, grid: _GridDistances, lattice: _Lattice
     radius = 1.0 / kappa
     prims = _primitives(cfg, kappa, clear.offsets, reverse)
     n_prims = prims.d.size
-    st, gl = scenario.start, scenario.goal
-    start = (st.x, st.y, st.theta)
-    goal = (gl.x, gl.y, gl.theta)
+    start, goal = ends
     prim_sag = _sag(prims.kappa, chord)
     prim_need = margin + prim_sag
     # a start or goal closer to the map than the cover allows may still be legal (the exact test
@@ -868,10 +869,16 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
                              f"collides with the static map ({', '.join(reasons)})")
     if math.hypot(gl.x - st.x, gl.y - st.y) < 1e-6 and abs(wrap_angle(gl.theta - st.theta)) < 1e-9:
         raise ValueError("no initial path: start and goal poses coincide; nothing to plan")
-    clear = _Clearance(scenario, cfg.disc_overhang)
-    grid = _grid_distances(clear, (st.x, st.y), (gl.x, gl.y))
+    # the planned point is the kinematic model's reference, the rear axle (the footprint centre
+    # when ego.rear_axle is 0, the paper's model): the curvature bound and "heading = tangent" hold
+    # there; the output poses are footprint centres again
+    shift = float(getattr(scenario.ego, "rear_axle", 0.0) or 0.0)
+    ends = tuple((p.x - shift * math.cos(p.theta), p.y - shift * math.sin(p.theta), p.theta)
+                 for p in (st, gl))
+    clear = _Clearance(scenario, cfg.disc_overhang, shift)
+    grid = _grid_distances(clear, ends[0][:2], ends[1][:2])
     kappa = cfg.curvature_factor * scenario.ego.max_curvature
-    h_start = grid.goal_distance(st.x, st.y)
+    h_start = grid.goal_distance(*ends[0][:2])
     if h_start == math.inf:
         raise ValueError(_no_path_message(scenario, "disconnected", reverse, kappa, cfg))
     # the position-only grid guides the search well while the start heading points down the grid
@@ -880,10 +887,10 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     lattice = None
     plain_budget = cfg.max_expansions
     if cfg.lattice_cell > 0:
-        if _headings_agree(grid, scenario, probe=6.0):
+        if _headings_agree(grid, ends, probe=6.0):
             plain_budget = min(cfg.max_expansions, cfg.plain_expansions)
         else:
-            lattice = _lattice_heuristic(clear, (gl.x, gl.y, gl.theta), 1.0 / kappa, cfg.lattice_cell)
+            lattice = _lattice_heuristic(clear, ends[1], 1.0 / kappa, cfg.lattice_cell)
     n = int(n_poses)
     # the output's pose spacing, first from the grid distance (but at most a primitive: wider
     # spacings are handled after the search, where the real one is known), then from the path
@@ -898,10 +905,10 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
         if attempt > 0:  # a rerun for wide pose spacing: a path exists, do not search for long
             budget = min(budget, cfg.plain_expansions)
         try:
-            start, segs = _search(scenario, clear, grid, lattice, cfg, reverse, margin, chord, budget)
+            start, segs = _search(scenario, ends, clear, grid, lattice, cfg, reverse, margin, chord, budget)
         except _NoPath as why:
             if lattice is None and cfg.lattice_cell > 0 and str(why) == "budget":
-                lattice = _lattice_heuristic(clear, (gl.x, gl.y, gl.theta), 1.0 / kappa, cfg.lattice_cell)
+                lattice = _lattice_heuristic(clear, ends[1], 1.0 / kappa, cfg.lattice_cell)
                 continue
             if attempt == 0:
                 raise ValueError(_no_path_message(scenario, str(why), reverse, kappa, cfg)) from None
@@ -913,7 +920,7 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
         if cfg.shortcut:
             candidates.insert(0, _shortcut(clear, start, segs, 1.0 / kappa, margin, chord, cfg.clearance))
         for cand in candidates:
-            traj = _to_trajectory(scenario, start, cand, n)
+            traj = _to_trajectory(scenario, start, cand, n, shift)
             # the verdict of check_trajectory(include_moving=False): the same dense poses, without
             # the clearance distances it also reports
             dense = traj.densified(max_ds=0.25, max_dt=0.05).poses
@@ -933,15 +940,15 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     )
 
 
-def _headings_agree(grid: _GridDistances, scenario, probe: float) -> bool:
+def _headings_agree(grid: _GridDistances, ends, probe: float) -> bool:
     """Does driving ``probe`` m along the start heading bring the car nearer the goal, and does the
     goal heading point away from the start (arriving along it comes from nearer the start)?
-    Distances on the position grid, m."""
-    st, gl = scenario.start, scenario.goal
-    h0 = grid.goal_distance(st.x, st.y)
-    h1 = grid.goal_distance(st.x + probe * math.cos(st.theta), st.y + probe * math.sin(st.theta))
-    g0 = grid.start_distance(gl.x, gl.y)
-    g1 = grid.start_distance(gl.x - probe * math.cos(gl.theta), gl.y - probe * math.sin(gl.theta))
+    ``ends``: the start and goal (x, y, theta); distances on the position grid, m."""
+    (sx, sy, sth), (gx, gy, gth) = ends
+    h0 = grid.goal_distance(sx, sy)
+    h1 = grid.goal_distance(sx + probe * math.cos(sth), sy + probe * math.sin(sth))
+    g0 = grid.start_distance(gx, gy)
+    g1 = grid.start_distance(gx - probe * math.cos(gth), gy - probe * math.sin(gth))
     return h1 < h0 - 0.5 * probe and g1 < g0 - 0.5 * probe
 
 
@@ -959,12 +966,16 @@ def _no_path_message(scenario, why: str, reverse: bool, kappa: float, cfg: Initi
     return head + f"no {kind} within curvature {kappa:.3f} 1/m exists at this resolution{tail}"
 
 
-def _to_trajectory(scenario, start, segs, n: int) -> Trajectory:
+def _to_trajectory(scenario, start, segs, n: int, shift: float = 0.0) -> Trajectory:
+    """``n`` poses uniform in arc length of the planned (reference-point) path, as footprint
+    centres ``shift`` m ahead of it; times from the chords between the centres."""
     total = sum(seg[2] for seg in segs)
     s = np.linspace(0.0, total, n)
     p = _sample_path(start, segs, s)
-    gl = scenario.goal
-    p[0] = start
+    p[:, 0] += shift * np.cos(p[:, 2])
+    p[:, 1] += shift * np.sin(p[:, 2])
+    st, gl = scenario.start, scenario.goal
+    p[0] = (st.x, st.y, st.theta)
     # the last heading on the branch of the path's own heading, so theta stays continuous
     p[-1] = (gl.x, gl.y, p[-1, 2] + wrap_angle(gl.theta - p[-1, 2]))
     # times from the chords between the poses, as astar_trajectory: each segment is driven at

@@ -235,3 +235,20 @@ def test_city_initial_path_is_fast():
     initial_trajectory(sc)
     # target 0.15 s on one free core; generous here because the test machine is shared
     assert time.perf_counter() - t0 < 1.5
+
+
+def test_rear_axle_reference_point():
+    import dataclasses
+
+    base = SCENARIOS["downtown"]()
+    if "rear_axle" not in {f.name for f in dataclasses.fields(base.ego)}:
+        pytest.skip("this EgoSpec has no rear_axle")
+    ra = 1.45
+    sc = dataclasses.replace(base, ego=dataclasses.replace(base.ego, rear_axle=ra))
+    tr = initial_trajectory(sc)
+    assert tr.x[0] == sc.start.x and tr.y[-1] == sc.goal.y
+    assert check_trajectory(sc, tr, include_moving=False).collision_free
+    # the curvature bound and "heading = tangent" hold for the rear axle, ra behind the centre
+    rx, ry = tr.x - ra * np.cos(tr.theta), tr.y - ra * np.sin(tr.theta)
+    assert np.min(terms.curvature_margin(NUMPY, rx, ry, tr.theta, sc.ego.max_curvature)) >= 0.0
+    assert np.median(np.abs(terms.nonholonomic_residual(NUMPY, rx, ry, tr.theta))) < 1e-6
