@@ -354,7 +354,7 @@ def ks_states(
     if trajectory.duration / float(step) > MAX_STEPS:
         raise ValueError(
             f"the plan lasts {trajectory.duration:.1f} s, more than {MAX_STEPS} time steps of {step} s: "
-            "not a CommonRoad trajectory (a plan timed from a near-zero speed?)"
+            "far longer than any CommonRoad scenario (is the plan timed right?)"
         )
     k_steps, ref = _grid_reference(trajectory, float(step))
 
