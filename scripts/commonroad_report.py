@@ -15,9 +15,10 @@ CommonRoad's verdict on it (``check_solution``: ``valid_solution`` and each of i
 ``reactive`` runs too when its package is installed (``compare.peers_reactive``). A scenario that
 fails to load, or a run that raises, is a row with the reason; none is skipped.
 
-Writes ``<out>/commonroad_runs.csv`` / ``.json`` (one row per run), ``<out>/commonroad_summary.md``
-(one row per scenario and method) and ``<out>/commonroad_report.png``: one panel per scenario with
-the road, the goal box, the recorded cars' tracks and each method's exported trajectory (first
+Writes ``<out>/commonroad_runs.jsonl`` as runs finish, then ``<out>/commonroad_runs.csv`` / ``.json``
+(one row per run), ``<out>/commonroad_summary.md`` (one row per scenario and method),
+``<out>/solutions/`` (the solution files) and ``<out>/commonroad_report.png``: one panel per scenario
+with the road, the goal box, the recorded cars' tracks and each method's exported trajectory (first
 seed), CommonRoad's verdict per method in the panel title.
 """
 
@@ -167,6 +168,12 @@ def run_one(path: Path, scenario, info, method: str, seed: int, out: Path) -> tu
     return row, {"centres": centres, "verdict": verdict}
 
 
+def _journal(out: Path, row: dict) -> None:
+    """Append a finished row to ``out/commonroad_runs.jsonl`` (a long report keeps what it did)."""
+    with open(out / "commonroad_runs.jsonl", "a") as fh:
+        fh.write(json.dumps(row, default=str) + "\n")
+
+
 def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_type: int):
     """Rows (and figure data) of every method and seed on one scenario file."""
     try:
@@ -175,6 +182,8 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
         reason = f"load: {type(err).__name__}: {err}"
         print(f"{path.name}: {reason}", flush=True)
         rows = [_blank(path, m, s) | {"error": reason} for m in methods for s in seeds]
+        for row in rows:
+            _journal(out, row)
         return rows, None, None, {}
     print(
         f"{path.name} ({info['scenario_id']}): goal {info['goal_kind']}, {len(scenario.moving_obstacles)} "
@@ -196,6 +205,7 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
                 if not isinstance(err, ValueError):  # a ValueError says what it is; others need a trace
                     traceback.print_exc(limit=3)
             rows.append(row)
+            _journal(out, row)
             print(
                 f"  {method} seed {seed}: success={row['success']} plan {_num(row['plan_s'])} s, exported "
                 f"free={row['exported_collision_free']}, CommonRoad: "
@@ -398,6 +408,7 @@ def main(argv=None) -> int:
     if not files:
         ap.error(f"no CommonRoad files (looked in {SHARED})")
     args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "commonroad_runs.jsonl").unlink(missing_ok=True)
 
     rows, panels = [], []
     for path in files:
