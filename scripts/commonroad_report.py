@@ -320,20 +320,21 @@ def draw_panel(ax, scenario, info, shown: dict, title: str) -> None:
         end = rectangle_corners(c.x[-1:], c.y[-1:], c.theta[-1:], scenario.ego.length, scenario.ego.width)[0]
         ax.add_patch(PolygonPatch(end, fc=colour, ec="black", lw=0.4, alpha=0.8, zorder=5))
     ax.plot(scenario.start.x, scenario.start.y, "o", color="black", ms=4, zorder=6)
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal", adjustable="datalim")  # fill the panel, keep metres square
+    # the view, grown to fill the panel with square metres (the road patches reach far beyond it)
+    ax.dataLim.set_points(np.array([lo, hi]))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view(tight=True)
     ax.tick_params(labelsize=6)
-    ax.set_title(title, fontsize=7)
+    ax.set_title(title, fontsize=8)
 
 
 def plot_report(path: Path, panels: list, methods) -> Path:
     """One panel per scenario (``panels``: (file name, scenario or None, info, shown, rows))."""
     n = len(panels)
-    ncol = min(n, 4)
+    ncol = min(n, 2)  # wide panels: most CommonRoad scenarios are long roads
     nrow = math.ceil(n / ncol)
     fig, axes = plt.subplots(
-        nrow, ncol, figsize=(4.2 * ncol, 4.4 * nrow + 0.8), squeeze=False, layout="constrained"
+        nrow, ncol, figsize=(8.0 * ncol, 3.6 * nrow + 1.2), squeeze=False, layout="constrained"
     )
     for ax, (name, scenario, info, shown, rows) in zip(axes.flat, panels, strict=False):
         verdicts = []

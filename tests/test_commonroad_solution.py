@@ -162,6 +162,7 @@ def test_checker_accepts_a_good_plan(lane1, tmp_path):
     json.dumps(v)  # JSON-able
 
 
+@pytest.mark.slow
 @needs_checker
 def test_checker_names_the_failed_parts(tmp_path):
     # lane 2: the recorded car (x = 20 + 10 t for t <= 2 s, y = 3.5) is hit by an ego in lane 2
@@ -202,3 +203,23 @@ def test_checker_rejects_a_wrong_start_and_an_infeasible_jump(lane1, tmp_path):
     jump = [ks(k, 10.0 + k + (3.0 if k >= 30 else 0.0)) for k in range(71)]
     v = checker.check_solution(solution(jump), lane1)
     assert v["failed"] == ["feasibility"] and v["infeasible_step"] == 29
+
+
+@pytest.mark.slow
+def test_plan_export_and_judge_end_to_end(tmp_path):
+    # the ego (20 m/s) starts 20 m behind the recorded car (10 m/s) in its own lane, whose recording
+    # ends at 2 s; goal: lane 1, x in [75, 85], heading within 0.2 rad, time steps 10..100
+    from dnfomp_nlp.planning import plan
+
+    road = write_road(tmp_path, goal=lane1_goal(steps=(10, 100)), v0=20.0, obs_x0=30.0, obs_y=0.0)
+    sc, info = load_commonroad_with_info(road)
+    result = plan(sc, method="ipopt", seed=0)
+    assert result.success and result.collision_free
+    states, centres = ks_states(result.trajectory, sc, initial_time_step=info["initial_time_step"])
+    assert states.within_limits and states.velocity[0] == 20.0
+    report = check_trajectory(sc, centres, max_ds=0.05, max_dt=0.01)
+    assert report.collision_free, report.first_collision
+    path = write_solution(result, road, tmp_path / "solutions", scenario=sc, states=states, tag="ipopt")
+    if HAVE_CHECKER:
+        v = checker.check_solution(path, road)
+        assert v["accepted"], v["reason"]
