@@ -1,0 +1,1067 @@
+"""``python -m compare.replan``: drive in closed loop while the moving car deviates from its schedule.
+
+    python -m compare.replan --scenario crossing                 # brake and late, 5 seeds
+    python -m compare.replan --scenario all --deviation late --seeds 0,1
+    python -m compare.replan --scenario crossing --quick         # smoke run
+
+The world: the scenario as announced (every moving car's schedule), and the truth, in which one car
+(the one that passes closest to the ego's first plan) deviates from its schedule: ``brake`` (it
+brakes hard at 6 m/s^2 at a time drawn from the seed 0.5-3 s before its closest approach, stops
+(even seeds) or slows to 25-50 % of its speed (odd seeds), holds that for 2-4 s, then speeds up at
+2 m/s^2 to its announced speed) or ``late`` (its whole schedule 1 s later). ``none`` keeps the
+schedule. The ego never learns the future of the truth, only the present.
+
+Three variants per (scenario, seed, deviation), each driven by the same simulated car
+(:mod:`compare.vehicle`, the CommonRoad single-track model by default) with the same driver:
+
+- ``closed_loop``: ``dnfomp_nlp.Planner`` plans on the announced world at t = 0, then replans at 10 Hz
+  (``--rate``) from the car's current state (pose and speed) with the current prediction. The
+  prediction (:func:`predict_obstacle`): a car observed on its schedule (within 0.5 m and 0.5 m/s) is
+  predicted by its schedule; one that is not, by constant speed along its announced route from where
+  it is seen now (the route is known from the map, the timing is not). The planner gets a new
+  prediction only when it moved by more than ``--prediction-tolerance`` m anywhere over the horizon,
+  because every new prediction costs a field refinement with the per-plan field. A replan that is
+  not ``solved`` is not driven: the car keeps its current plan if that is still collision-free against
+  the prediction, else takes the new plan if that is, else brakes along its current path.
+  Time is simulated: the car waits while the planner thinks (``--latency``: it drives on with the
+  old plan for the replan's measured wall time, and the next replan starts when this one is done).
+- ``open_loop``: the first plan, driven unchanged.
+- ``paper_replan``: the paper's continuous replanning (the registered method ``replan``: Adam with
+  snapshots of the cars frozen every 2 s), planned on the true world (it only ever reads the cars'
+  present poses, so it is told nothing of the future), its stitched trajectory driven by the car.
+
+Every driven trajectory is checked by ``dnfomp_nlp.geometry.check_trajectory`` against the true
+world (static map and the cars' true trajectories). Outputs in ``--out`` (default
+``results/replan/<scenario>/``): ``replan.json`` (every record, the deviations, the true cars),
+``runs.jsonl`` (each record as it ends), ``replan.md`` (the table) and ``replan.png`` (the figure).
+Bad input: one line on stderr, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from compare import records
+from compare.sim import FollowerConfig, VehicleParams
+from compare.vehicle import (
+    DEFAULT_FOLLOWER,
+    DEFAULT_VEHICLE,
+    VEHICLE_MODELS,
+    DriveLog,
+    PlanFollower,
+    make_car,
+    rear_offset,
+)
+from dnfomp_nlp.scenario import MovingObstacle, Scenario
+from dnfomp_nlp.trajectory import Trajectory
+
+PROG = "python -m compare.replan"
+DEVIATIONS = ("brake", "late", "none")
+DEFAULT_DEVIATIONS = ("brake", "late")
+VARIANTS = ("closed_loop", "open_loop", "paper_replan")
+PREDICTIONS = ("route-cv", "announced")
+DEFAULT_SEEDS = 5
+DEFAULT_N_POSES = 100
+QUICK_N_POSES = 40
+#: --quick: the paper's method with fewer Adam iterations (as ``compare.run --quick``)
+QUICK_PAPER_OPTIONS = {"solver.iterations": 400}
+#: a car's "late" deviation (s) and its brake manoeuvre (m/s^2, s)
+LATE_S = 1.0
+BRAKE_DECEL = 6.0
+RESUME_ACCEL = 2.0
+#: a car is on schedule while its observed place and speed are this close to the schedule (m, m/s)
+ON_SCHEDULE_M = 0.5
+ON_SCHEDULE_MPS = 0.5
+#: sampling of the true deviating car and of the predictions (s)
+TRUTH_DT = 0.1
+PREDICTION_DT = 0.25
+
+
+# ============================================================================ routes and schedules
+@dataclass(frozen=True, eq=False)
+class Route:
+    """A moving obstacle's announced path and schedule, in arc-length coordinates.
+
+    s, x, y, theta: (M,) knots of the path (arc length m strictly increasing, position m, unwrapped
+    heading rad). t_sched, s_sched: (K,) the schedule (s, m): where along the path the car is
+    announced to be when. Before s = 0 the path goes on straight backwards (a car that is late was
+    there); beyond its end the car stays at the end (as the schedule holds it).
+    """
+
+    s: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    t_sched: np.ndarray
+    s_sched: np.ndarray
+
+    @classmethod
+    def of(cls, obs: MovingObstacle) -> Route:
+        d = np.hypot(np.diff(obs.x), np.diff(obs.y))
+        s = np.concatenate([[0.0], np.cumsum(d)])
+        keep = np.concatenate([[True], d > 1e-9])
+        theta = np.unwrap(obs.theta)
+        return cls(s[keep], obs.x[keep], obs.y[keep], theta[keep], np.asarray(obs.t, float), s)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def point(self, s) -> np.ndarray:
+        """(K, 3) poses x, y, theta at arc lengths ``s`` (K,)."""
+        sq = np.atleast_1d(np.asarray(s, dtype=float))
+        x, y = np.interp(sq, self.s, self.x), np.interp(sq, self.s, self.y)
+        th = np.interp(sq, self.s, self.theta)
+        back = sq < 0.0
+        if np.any(back):
+            x[back] = self.x[0] + sq[back] * math.cos(self.theta[0])
+            y[back] = self.y[0] + sq[back] * math.sin(self.theta[0])
+        return np.stack([x, y, th], axis=1)
+
+    def _first_speed(self) -> float:
+        if self.t_sched.size < 2:
+            return 0.0
+        return float((self.s_sched[1] - self.s_sched[0]) / (self.t_sched[1] - self.t_sched[0]))
+
+    def scheduled(self, t) -> np.ndarray:
+        """Announced arc length (m) at times ``t`` (s); before the schedule starts, extrapolated back
+        at its first speed (the car was driving before), after it ends held."""
+        tq = np.atleast_1d(np.asarray(t, dtype=float))
+        s = np.interp(tq, self.t_sched, self.s_sched)
+        early = tq < self.t_sched[0]
+        s[early] = self.s_sched[0] + self._first_speed() * (tq[early] - self.t_sched[0])
+        return s
+
+    def scheduled_speed(self, t) -> np.ndarray:
+        """Announced speed (m/s) at times ``t``: the speed of the schedule's segment around t."""
+        tq = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.t_sched.size < 2:
+            return np.zeros(tq.size)
+        seg = np.diff(self.s_sched) / np.diff(self.t_sched)
+        i = np.clip(np.searchsorted(self.t_sched, tq, side="right") - 1, 0, seg.size - 1)
+        v = seg[i]
+        v[tq >= self.t_sched[-1]] = 0.0
+        v[tq < self.t_sched[0]] = self._first_speed()
+        return v
+
+    def speed_by_place(self, s: float) -> float:
+        """The announced speed (m/s) where the schedule passes arc length ``s`` (0 at the end)."""
+        if self.t_sched.size < 2 or s >= self.length:
+            return 0.0
+        seg = np.diff(self.s_sched) / np.diff(self.t_sched)
+        moving = seg > 1e-9
+        if not np.any(moving):
+            return 0.0
+        ends = self.s_sched[1:][moving]
+        i = min(int(np.searchsorted(ends, s)), ends.size - 1)
+        return float(seg[moving][i])
+
+
+# ============================================================================ deviations
+@dataclass(frozen=True)
+class Deviation:
+    """How the true car departs from its announced schedule.
+
+    kind: "brake", "late" or "none". obstacle: index of the deviating moving obstacle. t_conflict (s):
+    when the ego's first plan passes closest to it (as announced). delay (s, "late"). brake_time (s),
+    decel (m/s^2), low_speed (m/s; 0 = it stops), hold (s at the low speed), resume_accel (m/s^2),
+    "brake" only.
+    """
+
+    kind: str
+    obstacle: int = 0
+    t_conflict: float = 0.0
+    delay: float = 0.0
+    brake_time: float = math.inf
+    decel: float = BRAKE_DECEL
+    low_speed: float = 0.0
+    hold: float = 0.0
+    resume_accel: float = RESUME_ACCEL
+
+    def __post_init__(self) -> None:
+        if self.kind not in DEVIATIONS:
+            raise ValueError(f"deviation kind must be one of {DEVIATIONS}, got {self.kind!r}")
+
+
+def closest_approach_to(plan: Trajectory, obstacles: Sequence[MovingObstacle]) -> tuple[int, float]:
+    """(index, time s) of the moving obstacle that passes nearest to the ego's ``plan`` (centre to
+    centre, at the same times) among those that move; (-1, 0) when none moves."""
+    t = np.arange(plan.t[0], plan.t[-1] + 1e-9, 0.05)
+    ego = plan.at(t)
+    best, out = math.inf, (-1, 0.0)
+    for i, obs in enumerate(obstacles):
+        if Route.of(obs).length < 1.0:
+            continue
+        p = obs.pose_at(t)
+        d = np.hypot(p[:, 0] - ego[:, 0], p[:, 1] - ego[:, 1])
+        d[~obs.exists_at(t)] = math.inf
+        j = int(np.argmin(d))
+        if d[j] < best:
+            best, out = float(d[j]), (i, float(t[j]))
+    return out
+
+
+def make_deviation(kind: str, announced: Scenario, first_plan: Trajectory, seed: int) -> Deviation:
+    """The deviation of ``kind`` for this scenario and seed (see the module docstring); the car is
+    the moving obstacle nearest to ``first_plan``. ``none`` when no obstacle moves."""
+    index, t_c = closest_approach_to(first_plan, announced.moving_obstacles)
+    if kind == "none" or index < 0:
+        return Deviation("none", max(index, 0), t_c)
+    if kind == "late":
+        return Deviation("late", index, t_c, delay=LATE_S)
+    rng = np.random.default_rng([int(seed), 14])
+    lead, hold = rng.uniform(0.5, 3.0), rng.uniform(2.0, 4.0)
+    route = Route.of(announced.moving_obstacles[index])
+    t_b = max(t_c - lead, 0.5)
+    v_b = float(route.scheduled_speed([t_b])[0])
+    low = 0.0 if seed % 2 == 0 else float(rng.uniform(0.25, 0.5)) * v_b
+    return Deviation("brake", index, t_c, brake_time=t_b, low_speed=low, hold=hold)
+
+
+def true_progress(route: Route, dev: Deviation, t_end: float, dt: float = 0.01) -> tuple[np.ndarray, ...]:
+    """(t, s, v): the true car's time grid (s), arc length (m) and speed (m/s) on [0, t_end]."""
+    t = np.arange(0.0, t_end + dt / 2, dt)
+    if dev.kind == "late":
+        return t, route.scheduled(t - dev.delay), route.scheduled_speed(t - dev.delay)
+    s, v = route.scheduled(t), route.scheduled_speed(t)
+    if dev.kind == "none" or dev.brake_time >= t_end:
+        return t, s, v
+    k0 = int(np.searchsorted(t, dev.brake_time))
+    s_k, v_k, t_low = float(s[k0]), float(v[k0]), None
+    for k in range(k0, t.size):
+        s[k], v[k] = s_k, v_k
+        if t_low is None:  # braking
+            v_next = max(v_k - dev.decel * dt, dev.low_speed)
+            if v_next <= dev.low_speed + 1e-12:
+                t_low = t[k]
+        elif t[k] < t_low + dev.hold:  # holding the low speed
+            v_next = dev.low_speed
+        else:  # back to the announced speed of the place
+            v_next = min(v_k + dev.resume_accel * dt, route.speed_by_place(s_k))
+        s_k = min(s_k + 0.5 * (v_k + v_next) * dt, route.length)
+        v_k = v_next if s_k < route.length else 0.0
+    return t, s, v
+
+
+@dataclass(frozen=True, eq=False)
+class CarTruth:
+    """One moving obstacle as it really drives: its announced route, its true progress, the true
+    MovingObstacle (the announced one itself when it keeps its schedule)."""
+
+    announced: MovingObstacle
+    route: Route
+    t: np.ndarray
+    s: np.ndarray
+    v: np.ndarray
+    obstacle: MovingObstacle
+    deviates: bool
+
+    def observe(self, t: float) -> tuple[float, float]:
+        """What the ego's sensors give at time ``t`` (s): the car's place along its route (m) and its
+        speed (m/s) now (a perfect tracker; nothing of its future)."""
+        return float(np.interp(t, self.t, self.s)), float(np.interp(t, self.t, self.v))
+
+
+def make_truth(announced: Scenario, dev: Deviation, t_end: float) -> list[CarTruth]:
+    """Every moving obstacle's truth on [0, t_end] s under ``dev``."""
+    out = []
+    for i, obs in enumerate(announced.moving_obstacles):
+        route = Route.of(obs)
+        deviates = dev.kind != "none" and i == dev.obstacle
+        t, s, v = true_progress(route, dev if deviates else Deviation("none"), t_end)
+        if deviates:
+            ts = np.arange(0.0, t_end + TRUTH_DT / 2, TRUTH_DT)
+            p = route.point(np.interp(ts, t, s))
+            shift = dev.delay if dev.kind == "late" else 0.0
+            existence = (obs.existence[0] + shift, obs.existence[1] + shift)
+            true_obs = MovingObstacle(obs.length, obs.width, ts, p[:, 0], p[:, 1], p[:, 2], existence)
+        else:
+            true_obs = obs
+        out.append(CarTruth(obs, route, t, s, v, true_obs, deviates))
+    return out
+
+
+def true_scenario(announced: Scenario, truths: Sequence[CarTruth]) -> Scenario:
+    return announced.with_moving_obstacles([c.obstacle for c in truths])
+
+
+# ============================================================================ prediction
+def predict_obstacle(car: CarTruth, t: float, rule: str, horizon: float) -> MovingObstacle:
+    """The prediction of one car made at time ``t`` (s) from what has been observed up to now (``rule``):
+
+    "route-cv": the announced schedule while the car is observed on it (within ON_SCHEDULE_M and
+    ON_SCHEDULE_MPS); otherwise the car's observed track since t = 0 followed by constant speed along
+    its announced route from its place now, over ``horizon`` s (then held). "announced": always the
+    announced schedule (no prediction updates). A car not in the world now (outside its existence
+    window) is predicted by its schedule. The observed past carries no information about the future
+    the ego plans for; it keeps the planner's focus set (poses of the cars near the route, any time)
+    from going empty once a car has left the route (see the report on ``ScenarioField.retarget``).
+    """
+    ann = car.announced
+    if rule == "announced" or not bool(ann.exists_at([t])[0]):
+        return ann
+    s_obs, v_obs = car.observe(t)
+    s_sched = float(car.route.scheduled([t])[0])
+    v_sched = float(car.route.scheduled_speed([t])[0])
+    if abs(s_obs - s_sched) <= ON_SCHEDULE_M and abs(v_obs - v_sched) <= ON_SCHEDULE_MPS:
+        return ann
+    past = np.arange(0.0, t - 1e-9, PREDICTION_DT)
+    future = t + np.arange(0.0, horizon + PREDICTION_DT / 2, PREDICTION_DT)
+    ahead = np.minimum(s_obs + v_obs * (future - t), car.route.length)
+    s = np.concatenate([np.interp(past, car.t, car.s), ahead])
+    p = car.route.point(s)
+    return MovingObstacle(ann.length, ann.width, np.concatenate([past, future]), p[:, 0], p[:, 1], p[:, 2],
+                          ann.existence)
+
+
+def prediction_shift(old: Sequence[MovingObstacle], new: Sequence[MovingObstacle], plan: Trajectory,
+                     t: float, horizon: float, radius: float) -> float:
+    """Largest distance (m) between the positions two predictions give over [t, t + horizon] s, counted
+    only at times when the ``new`` one puts the car within ``radius`` m of the ego's ``plan`` at the
+    same time: a car predicted far from where the ego will be cannot change its plan (and the
+    planner's field refinement fails on a prediction that never comes near the route: see the report
+    on ``ScenarioField.retarget``); inf when the obstacle lists differ in length."""
+    if len(old) != len(new):
+        return math.inf
+    t_end = min(t + horizon, float(plan.t[-1]))
+    times = t + np.arange(0.0, max(t_end - t, 0.0) + PREDICTION_DT / 2, PREDICTION_DT)
+    ego = plan.at(times)
+    worst = 0.0
+    for a, b in zip(old, new, strict=True):
+        if a is b:
+            continue
+        pa, pb = a.pose_at(times), b.pose_at(times)
+        near = np.hypot(pb[:, 0] - ego[:, 0], pb[:, 1] - ego[:, 1]) <= radius
+        if np.any(near):
+            d = np.hypot(pa[near, 0] - pb[near, 0], pa[near, 1] - pb[near, 1])
+            worst = max(worst, float(np.max(d)))
+    return worst
+
+
+# ============================================================================ the closed loop
+@dataclass(frozen=True)
+class LoopSettings:
+    """How the loop runs (units in brackets).
+
+    rate_hz [1/s]: replanning rate. latency: drive on with the old plan while the planner thinks
+    (for its measured wall time), else simulated time (the world waits). prediction: a rule of
+    :func:`predict_obstacle`. prediction_tolerance [m]: hand the planner a new prediction only when it
+    moved more than this. prediction_horizon [s]. final_s [s]: no replan once the current plan ends
+    within this time (it is then followed to the goal). goal_tolerance [m], heading_tolerance [rad]:
+    the car has reached the goal when its centre is in the goal box grown by this much with the
+    heading within the goal's tolerance plus this. extra_time [s]: the drive ends this long after the
+    first plan's end if the goal is not reached. emergency_decel [m/s^2]: braking along the path
+    when no plan is safe. check_dt [s]: sampling of the driven trajectory for the exact check.
+    """
+
+    rate_hz: float = 10.0
+    latency: bool = False
+    prediction: str = "route-cv"
+    prediction_tolerance: float = 0.25
+    relevance_radius: float = 15.0
+    prediction_horizon: float = 40.0
+    final_s: float = 1.5
+    goal_tolerance: float = 1.0
+    heading_tolerance: float = 0.3
+    extra_time: float = 30.0
+    emergency_decel: float = 6.0
+    check_dt: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 100.0):
+            raise ValueError(f"rate_hz must be in (0, 100] Hz, got {self.rate_hz}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        for name in ("prediction_tolerance", "final_s", "goal_tolerance", "heading_tolerance", "extra_time"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+        for name in ("prediction_horizon", "relevance_radius", "emergency_decel", "check_dt"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be positive, got {value}")
+
+
+def at_goal(scenario: Scenario, pose: tuple[float, float, float], s: LoopSettings) -> bool:
+    """Is the centre ``pose`` (x, y, theta) in the goal box grown by the tolerances?"""
+    g, region = scenario.goal, scenario.goal_region
+    c, sn = math.cos(g.theta), math.sin(g.theta)
+    dx, dy = pose[0] - g.x, pose[1] - g.y
+    along, across = c * dx + sn * dy, -sn * dx + c * dy
+    heading = abs(math.remainder(pose[2] - g.theta, 2.0 * math.pi))
+    return (abs(along) <= region.half_length + s.goal_tolerance
+            and abs(across) <= region.half_width + s.goal_tolerance
+            and heading <= region.heading_tolerance + s.heading_tolerance)
+
+
+def remainder_from(plan: Trajectory, t: float) -> Trajectory | None:
+    """The part of ``plan`` after time ``t`` (s), from its pose at t; None when less than 2 poses."""
+    rest = plan.poses[plan.t > t + 1e-6]
+    if rest.shape[0] < 1:
+        return None
+    return Trajectory.from_poses(np.concatenate([plan.at(np.array([t])), rest], axis=0))
+
+
+def braking_plan(plan: Trajectory, s_from: float, v0: float, t0: float, decel: float) -> Trajectory:
+    """Stop along ``plan``'s path: from arc length ``s_from`` (m) at speed ``v0`` (m/s) and time ``t0``
+    (s), braking at ``decel`` (m/s^2), then standing 5 s."""
+    s_nodes = plan.arclength
+    t_stop = max(v0, 0.0) / decel
+    tau = np.append(np.arange(0.0, t_stop, 0.1), t_stop)
+    tau = np.append(np.unique(tau), t_stop + 5.0)
+    s = s_from + np.minimum(v0 * tau - 0.5 * decel * tau**2, v0 * v0 / (2.0 * decel))
+    s = np.minimum(s, s_nodes[-1])
+    theta = np.interp(s, s_nodes, np.unwrap(plan.theta))
+    return Trajectory(np.interp(s, s_nodes, plan.x), np.interp(s, s_nodes, plan.y), theta, t0 + tau)
+
+
+@dataclass
+class LoopResult:
+    """A drive: the log at the sim rate, the replans (one dict each) and whether the goal was reached."""
+
+    log: DriveLog
+    replans: list[dict[str, Any]]
+    reached_goal: bool
+    driving_time: float
+    plans: list[tuple[float, Trajectory]]  # (time it was switched to, plan)
+
+
+def _replan_once(planner, car, t: float, truths: Sequence[CarTruth], current: Trajectory,
+                 driver: PlanFollower, s: LoopSettings) -> tuple[dict[str, Any], Trajectory | None]:
+    """One replan at time ``t`` from the car's state; (its record, the plan to drive or None = keep)."""
+    preds = [predict_obstacle(c, t, s.prediction, s.prediction_horizon) for c in truths]
+    shift = prediction_shift(planner.scenario.moving_obstacles, preds, current, t, s.prediction_horizon,
+                             s.relevance_radius)
+    update = shift > s.prediction_tolerance
+    x, y, th = car.pose
+    start = (x, y, th, max(car.v, 0.0))
+    entry: dict[str, Any] = {"t": round(t, 6), "prediction_updated": bool(update),
+                             "prediction_shift": shift if math.isfinite(shift) else None}
+    cpu = time.process_time()
+    try:
+        res = planner.replan(start=start, t0=t, moving_obstacles=preds if update else None)
+    except ValueError as err:
+        res, entry["error"] = None, str(err).splitlines()[0][:200]
+    if res is None and update:
+        # the planner refused the new prediction (see the report: an empty focus set raises in the
+        # field's refinement); replan with the prediction it has rather than not at all
+        entry["prediction_updated"] = False
+        try:
+            res = planner.replan(start=start, t0=t)
+        except ValueError as err:
+            entry["error"] += f"; without the update: {str(err).splitlines()[0][:200]}"
+    if res is None:
+        entry.update(status="error", wall_s=None, cpu_s=time.process_time() - cpu, iterations=0,
+                     decision="kept")
+        return entry, None
+    entry.update(status=res.status, wall_s=float(res.timings["total"]), cpu_s=time.process_time() - cpu,
+                 iterations=int(res.iterations))
+    if res.status == "solved":
+        entry["decision"] = "new"
+        return entry, res.trajectory
+    from dnfomp_nlp.geometry import check_trajectory
+
+    rest = remainder_from(current, t)
+    if rest is not None and check_trajectory(planner.scenario, rest).collision_free:
+        entry["decision"] = "kept"
+        return entry, None
+    if res.collision_free:
+        entry["decision"] = "new_unsolved"
+        return entry, res.trajectory
+    entry["decision"] = "brake"
+    return entry, braking_plan(current, driver.along(x, y), car.v, t, s.emergency_decel)
+
+
+def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth], car,
+                settings: LoopSettings, planner=None, follower: FollowerConfig = DEFAULT_FOLLOWER,
+                vehicle: VehicleParams = DEFAULT_VEHICLE) -> LoopResult:
+    """Drive ``car`` from ``first``'s start toward ``scenario``'s goal. With a ``planner`` (a
+    ``dnfomp_nlp.Planner`` whose last plan is ``first``) replan at ``settings.rate_hz`` from the car's
+    state with the prediction of ``truths`` (:func:`predict_obstacle`); without one follow ``first``.
+
+    The drive ends at the goal (:func:`at_goal`) or ``extra_time`` s after ``first`` ends.
+    """
+    dt = follower.dt
+    every = max(1, int(round(1.0 / (settings.rate_hz * dt))))
+    driver = PlanFollower(first, vehicle, follower, rear_offset(car))
+    car.reset(float(first.x[0]), float(first.y[0]), float(first.theta[0]), driver.start_speed())
+    current, plans = first, [(float(first.t[0]), first)]
+    log, replans = DriveLog(), []
+    t_cap = float(first.t[-1]) + settings.extra_time
+    next_replan, pending = 0, None  # step index of the next replan; (step, plan) waiting to switch
+    reached, k = False, 0
+    while True:
+        t = float(first.t[0]) + k * dt
+        log.record(t, car)
+        if at_goal(scenario, car.pose, settings):
+            reached = True
+            break
+        if t >= t_cap - 1e-9:
+            break
+        if pending is not None and k >= pending[0]:
+            current, driver = pending[1], PlanFollower(pending[1], vehicle, follower, rear_offset(car))
+            plans.append((t, current))
+            pending = None
+        if planner is not None and k >= next_replan and pending is None:
+            last = current.poses[-1]
+            if float(last[3]) - t < settings.final_s and at_goal(scenario, tuple(last[:3]), settings):
+                next_replan = k + every  # the plan ends at the goal within final_s: follow it there
+            else:
+                entry, new = _replan_once(planner, car, t, truths, current, driver, settings)
+                replans.append(entry)
+                wait = 0
+                if settings.latency and entry["wall_s"] is not None:
+                    wait = int(math.ceil(entry["wall_s"] / dt - 1e-9))
+                if new is not None:
+                    if wait == 0:
+                        current, driver = new, PlanFollower(new, vehicle, follower, rear_offset(car))
+                        plans.append((t, current))
+                    else:
+                        pending = (k + wait, new)
+                next_replan = k + max(every, wait)
+        delta, force = driver.command(t, car)
+        car.step(delta, force, dt, first=k == 0)
+        k += 1
+    return LoopResult(log, replans, reached, float(log.t[-1] - log.t[0]), plans)
+
+
+# ============================================================================ records
+def _quantiles(values: Sequence[float]) -> dict[str, float | None]:
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    if v.size == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+
+
+def drive_record(truth: Scenario, result: LoopResult, settings: LoopSettings) -> dict[str, Any]:
+    """The exact verdict of the driven trajectory against the true world, and the drive's summary."""
+    from dnfomp_nlp.geometry import check_trajectory
+
+    driven = result.log.trajectory(settings.check_dt)
+    report = check_trajectory(truth, driven)
+    return {
+        "collision_free": bool(report.collision_free),
+        "first_collision": report.first_collision,
+        "min_clearance_moving": float(report.min_clearance_moving),
+        "min_clearance_static": float(report.min_clearance_static),
+        "reached_goal": bool(result.reached_goal),
+        "driving_time": float(result.driving_time),
+        "max_speed": float(np.max(result.log.v)),
+        "max_abs_slip": float(np.max(np.abs(result.log.slip))),
+        "driven": driven.to_dict(),
+    }
+
+
+def replan_summary(replans: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Counts and time quantiles (s) of a loop's replans."""
+    statuses: dict[str, int] = {}
+    decisions: dict[str, int] = {}
+    for r in replans:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+        decisions[r.get("decision", "new")] = decisions.get(r.get("decision", "new"), 0) + 1
+    wall = _quantiles([r.get("wall_s") for r in replans])
+    cpu = _quantiles([r.get("cpu_s") for r in replans])
+    return {
+        "n_replans": len(replans),
+        "n_solved": statuses.get("solved", 0),
+        "statuses": statuses,
+        "decisions": decisions,
+        "prediction_updates": sum(1 for r in replans if r.get("prediction_updated")),
+        "planner_errors": sum(1 for r in replans if r.get("error")),
+        "replan_wall_median": wall["median"], "replan_wall_p95": wall["p95"], "replan_wall_max": wall["max"],
+        "replan_cpu_median": cpu["median"], "replan_cpu_p95": cpu["p95"],
+    }
+
+
+def paper_replans(result) -> list[dict[str, Any]]:
+    """The paper method's replans (t, status, wall_s) from its PlanResult (wall time per replan from
+    the end of its trace rows; the first one includes the 700-iteration first plan)."""
+    ends: dict[int, float] = {}
+    for row in result.trace:
+        if "replan" in row:
+            ends[int(row["replan"])] = float(row["wall_s"])
+    out, previous = [], 0.0
+    for k, info in enumerate(result.extra.get("replans", [])):
+        end = ends.get(k)
+        wall = None if end is None else end - previous
+        previous = end if end is not None else previous
+        status = "solved" if info.get("status") == "solved" else str(info.get("status"))
+        out.append({"t": float(info["t"]), "status": status, "wall_s": wall, "decision": "new"})
+    return out
+
+
+# ============================================================================ one case
+@dataclass(frozen=True)
+class RunSettings:
+    """Everything a case runs with (see the CLI)."""
+
+    method: str = "ipopt"
+    field_model: str = "scenario"
+    n_poses: int = DEFAULT_N_POSES
+    vehicle: str = "st"
+    variants: tuple[str, ...] = VARIANTS
+    planner_options: tuple[tuple[str, Any], ...] = ()
+    paper_options: tuple[tuple[str, Any], ...] = ()
+    loop: LoopSettings = LoopSettings()
+
+
+def _new_car(s: RunSettings, announced: Scenario):
+    vt = announced.ego.vehicle_type or 2
+    wheelbase = announced.ego.wheelbase
+    vehicle = VehicleParams(wheelbase=wheelbase, rear_axle_to_centre=0.5 * wheelbase)
+    return make_car(s.vehicle, vehicle, vt if vt in (1, 2, 3) else 2), vehicle
+
+
+def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: str | None = None,
+             log=print) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """One (scenario, seed, deviation): the first plan, the deviation, every variant.
+
+    Returns (the case: deviation, true cars, first plan; the variants' records).
+    """
+    import dnfomp_nlp
+    from dnfomp_nlp.planner import Planner
+
+    label = label or announced.name
+    options = {"field_model": s.field_model, **dict(s.planner_options)}
+    planner = Planner(announced, method=s.method, seed=seed, n_poses=s.n_poses, **options)
+    first = planner.plan()
+    dev = make_deviation(kind, announced, first.trajectory, seed)
+    t_end = float(first.trajectory.t[-1]) + s.loop.extra_time + 5.0
+    for obs in announced.moving_obstacles:
+        t_end = max(t_end, float(obs.t[-1]) + dev.delay)
+    truths = make_truth(announced, dev, t_end)
+    truth = true_scenario(announced, truths)
+    case = {"scenario": label, "seed": seed, "deviation": dataclasses.asdict(dev),
+            "first_plan": {"status": first.status, "total_s": float(first.timings["total"]),
+                           "trajectory": first.trajectory.to_dict()},
+            "true_obstacles": [c.obstacle.to_dict() for c in truths if c.deviates]}
+    base = {"scenario": label, "seed": seed, "deviation": kind, "vehicle": s.vehicle,
+            "method": s.method, "field_model": s.field_model, "prediction": s.loop.prediction,
+            "latency": s.loop.latency, "rate_hz": s.loop.rate_hz}
+    out = []
+    for variant in s.variants:
+        t0 = time.perf_counter()
+        rec = {**base, "variant": variant}
+        if variant == "closed_loop":
+            car, vehicle = _new_car(s, announced)
+            result = closed_loop(announced, first.trajectory, truths, car, s.loop, planner, vehicle=vehicle)
+            rec.update(replan_summary(result.replans), replans=result.replans)
+        elif variant == "open_loop":
+            car, vehicle = _new_car(s, announced)
+            result = closed_loop(announced, first.trajectory, truths, car, s.loop, vehicle=vehicle)
+            rec.update(replan_summary([]))
+        else:
+            paper = dnfomp_nlp.plan(truth, "replan", seed=seed, n_poses=s.n_poses, **dict(s.paper_options))
+            car, vehicle = _new_car(s, announced)
+            result = closed_loop(announced, paper.trajectory, truths, car, s.loop, vehicle=vehicle)
+            reps = paper_replans(paper)
+            rec.update(replan_summary(reps), replans=reps, plan_status=paper.status,
+                       plan_collision_free=bool(paper.collision_free),
+                       plan_total_s=float(paper.timings["total"]))
+        rec.update(drive_record(truth, result, s.loop))
+        rec["wall_s"] = time.perf_counter() - t0
+        out.append(rec)
+        log(f"{label} seed {seed} {kind:5s} {variant:12s}: "
+            f"{'collision-free' if rec['collision_free'] else 'COLLIDES'}, clearance "
+            f"{rec['min_clearance_moving']:.2f} m, goal {'reached' if rec['reached_goal'] else 'MISSED'} in "
+            f"{rec['driving_time']:.1f} s, replans {rec['n_solved']}/{rec['n_replans']} solved, median "
+            f"{_ms(rec['replan_wall_median'])} ms ({rec['wall_s']:.0f} s)")
+    return case, out
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{1e3 * value:.0f}"
+
+
+# ============================================================================ table
+def table(records_: Sequence[dict[str, Any]]) -> str:
+    """Markdown table: one row per (scenario, deviation, variant), seeds aggregated."""
+    head = ("| scenario | deviation | variant | collision-free | min clearance to car m, median [min] | "
+            "reached goal | driving time s | replans solved | replan wall ms median / p95 | "
+            "replan CPU ms median / p95 | not driven: kept / unsolved / brake |")
+    rows = [head, "|" + "---|" * 11]
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in records_:
+        groups.setdefault((r["scenario"], r["deviation"], r["variant"]), []).append(r)
+    for (scen, dev, variant), rs in groups.items():
+        n = len(rs)
+        clear = [r["min_clearance_moving"] for r in rs]
+        times = [r["driving_time"] for r in rs if r["reached_goal"]]
+        walls = [x.get("wall_s") for r in rs for x in r.get("replans", [])]
+        cpus = [x.get("cpu_s") for r in rs for x in r.get("replans", [])]
+        solved, total = sum(r["n_solved"] for r in rs), sum(r["n_replans"] for r in rs)
+        w, c = _quantiles(walls), _quantiles(cpus)
+        dec = {k: sum(r.get("decisions", {}).get(k, 0) for r in rs)
+               for k in ("kept", "new_unsolved", "brake")}
+        fallbacks = f"{dec['kept']} / {dec['new_unsolved']} / {dec['brake']} |"
+        rows.append(
+            f"| {scen} | {dev} | {variant} | {sum(r['collision_free'] for r in rs)}/{n} | "
+            f"{np.median(clear):.2f} [{min(clear):.2f}] | {sum(r['reached_goal'] for r in rs)}/{n} | "
+            f"{(f'{np.median(times):.1f}' if times else '-')} | {solved}/{total} | "
+            f"{_ms(w['median'])} / {_ms(w['p95'])} | {_ms(c['median'])} / {_ms(c['p95'])} | "
+            + (fallbacks if variant == "closed_loop" else "- |"))
+    return "\n".join(rows) + "\n"
+
+
+# ============================================================================ figure
+_COLOURS = {"closed_loop": "#1f77b4", "open_loop": "#ff7f0e", "paper_replan": "#2ca02c"}
+
+
+def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs: Sequence[dict[str, Any]],
+                     path: Path, seed: int | None = None) -> Path:
+    """Per deviation one row: the driven paths of the variants near the conflict (one seed) with the
+    car's true and announced rectangles and the ego's at three times; the distance to the car over
+    time (every seed, the shown one bold); the closed loop's replan times (every seed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    from compare.figures import draw_map
+    from dnfomp_nlp.geometry import clearances, rectangle_corners
+
+    kinds = list(dict.fromkeys(c["deviation"]["kind"] for c in cases))
+    if not kinds:
+        raise ValueError("plot_case_figure needs at least one case")
+    fig, axes = plt.subplots(len(kinds), 3, figsize=(17, 5.2 * len(kinds)), squeeze=False,
+                             gridspec_kw={"width_ratios": [1.25, 1.0, 0.8]})
+    for row, kind in zip(axes, kinds, strict=True):
+        kind_cases = [c for c in cases if c["deviation"]["kind"] == kind]
+        shown = next((c for c in kind_cases if seed is None or c["seed"] == seed), kind_cases[0])
+        truth = _case_truth(announced, shown)
+        runs = {r["variant"]: r for r in recs if r["deviation"] == kind and r["seed"] == shown["seed"]}
+        ax = row[0]
+        draw_map(ax, announced)
+        dev = shown["deviation"]
+        idx = dev["obstacle"]
+        t_c = _conflict_time(truth, runs, dev)
+        times = np.array([t_c - 2.0, t_c, t_c + 2.0])
+        shades = ["0.65", "0.35", "0.0"]
+        focus = []
+        ann = announced.moving_obstacles[idx] if announced.moving_obstacles else None
+        real = truth.moving_obstacles[idx] if truth.moving_obstacles else None
+        for variant, r in runs.items():
+            tr = Trajectory.from_dict(r["driven"])
+            ax.plot(tr.x, tr.y, color=_COLOURS[variant], lw=1.8, zorder=4,
+                    label=f"{variant.replace('_', ' ')}: "
+                          f"{'collision-free' if r['collision_free'] else 'COLLIDES'}, "
+                          f"{r['min_clearance_moving']:.1f} m")
+            poses = tr.at(times[times <= tr.t[-1]])
+            for p, tone in zip(poses, shades, strict=False):
+                c = rectangle_corners(p[0:1], p[1:2], p[2:3], announced.ego.length, announced.ego.width)[0]
+                ax.add_patch(Polygon(c, closed=True, facecolor=_COLOURS[variant], edgecolor=tone, lw=1.2,
+                                     alpha=0.55, zorder=5))
+                focus.append(p[:2])
+            first = r.get("first_collision")
+            if first:
+                ax.plot(first["x"], first["y"], "x", color="red", ms=13, mew=3, zorder=8)
+        if real is not None:
+            for obs, style, name in ((ann, "--", "announced"), (real, "-", "true")):
+                poses = obs.pose_at(times)
+                for j, (p, tone) in enumerate(zip(poses, shades, strict=True)):
+                    c = rectangle_corners(p[0:1], p[1:2], p[2:3], obs.length, obs.width)[0]
+                    ax.add_patch(Polygon(c, closed=True, fill=style == "-", facecolor="#d62728",
+                                         edgecolor="#d62728" if style == "--" else tone, ls=style, lw=1.4,
+                                         alpha=0.5 if style == "-" else 1.0, zorder=6,
+                                         label=f"car, {name}" if j == 0 else None))
+                    ax.annotate(f"{times[j]:.0f} s", p[:2], fontsize=7, color="#7f0000", zorder=9,
+                                xytext=(3, 3), textcoords="offset points")
+                    focus.append(p[:2])
+        _zoom(ax, np.array(focus) if focus else None)
+        ax.set_title(f"{announced.name}, '{kind}' (seed {shown['seed']}): {_deviation_text(dev)}\n"
+                     f"rectangles at t = {', '.join(f'{x:.1f}' for x in times)} s (light to dark)",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="best")
+
+        ax = row[1]
+        for r in recs:
+            if r["deviation"] != kind:
+                continue
+            tr = Trajectory.from_dict(r["driven"])
+            truth_r = _case_truth(announced, next(c for c in kind_cases if c["seed"] == r["seed"]))
+            _, moving = clearances(truth_r, tr.poses)
+            bold = r["seed"] == shown["seed"]
+            ax.plot(tr.t, moving, color=_COLOURS[r["variant"]], lw=1.8 if bold else 0.7,
+                    alpha=1.0 if bold else 0.45,
+                    label=r["variant"].replace("_", " ") if bold else None)
+        ax.axhline(0.0, color="red", lw=1.0)
+        ax.set_ylim(-0.5, 15.0)
+        ax.set_xlabel("time, s")
+        ax.set_ylabel("clearance to the moving car (exact, m); 0 = collision")
+        ax.set_title(f"distance to the true car while driving ({len(kind_cases)} seeds; seed "
+                     f"{shown['seed']} bold)", fontsize=9)
+        if kind == "brake":
+            ax.axvline(dev["brake_time"], color="0.5", ls=":", lw=1, label="the car brakes")
+        ax.set_xlim(left=0.0)
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=7)
+
+        ax = row[2]
+        closed = [x for r in recs if r["deviation"] == kind and r["variant"] == "closed_loop"
+                  for x in r.get("replans", [])]
+        walls = np.array([x["wall_s"] for x in closed if x.get("wall_s") is not None]) * 1e3
+        if walls.size:
+            bins = np.logspace(np.log10(max(walls.min(), 1.0)), np.log10(walls.max() * 1.05), 30)
+            ok = np.array([x["wall_s"] * 1e3 for x in closed if x.get("wall_s") is not None
+                           and not x.get("prediction_updated")])
+            upd = np.array([x["wall_s"] * 1e3 for x in closed if x.get("wall_s") is not None
+                            and x.get("prediction_updated")])
+            ax.hist([ok, upd], bins=bins, stacked=True, color=["#1f77b4", "#9467bd"],
+                    label=["same prediction", "new prediction (field refined)"])
+            ax.set_xscale("log")
+            ax.axvline(100.0, color="red", ls="--", lw=1.2, label="100 ms (10 Hz)")
+            ax.axvline(float(np.median(walls)), color="black", lw=1.0,
+                       label=f"median {np.median(walls):.0f} ms, p95 {np.percentile(walls, 95):.0f} ms")
+            ax.legend(fontsize=7)
+        ax.set_xlabel("closed-loop replan wall time, ms (planner's timings['total'])")
+        ax.set_ylabel("replans")
+        n_solved = sum(1 for x in closed if x.get("status") == "solved")
+        ax.set_title(f"replan times, every seed: {n_solved}/{len(closed)} solved", fontsize=9)
+    fig.suptitle(f"Closed-loop replanning on '{announced.name}' while the car deviates from its schedule "
+                 f"(car model: {recs[0]['vehicle'] if recs else '?'}; simulated time)", fontsize=11)
+    fig.tight_layout()
+    try:
+        with records.atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
+    return Path(path)
+
+
+def _case_truth(announced: Scenario, case: dict[str, Any]) -> Scenario:
+    idx = case["deviation"]["obstacle"]
+    obstacles = list(announced.moving_obstacles)
+    if case["true_obstacles"]:
+        obstacles[idx] = MovingObstacle.from_dict(case["true_obstacles"][0])
+    return announced.with_moving_obstacles(obstacles)
+
+
+def _conflict_time(truth: Scenario, runs: dict[str, dict[str, Any]], dev: dict[str, Any]) -> float:
+    """When the shown closed loop (else any variant) passes closest to the true car, s."""
+    from dnfomp_nlp.geometry import clearances
+
+    r = runs.get("closed_loop") or next(iter(runs.values()), None)
+    if r is None or not truth.moving_obstacles:
+        return float(dev.get("t_conflict", 0.0))
+    tr = Trajectory.from_dict(r["driven"])
+    _, moving = clearances(truth, tr.poses)
+    return float(tr.t[int(np.argmin(moving))])
+
+
+def _zoom(ax, pts: np.ndarray | None, margin: float = 18.0) -> None:
+    if pts is None or pts.size == 0:
+        return
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    centre, half = 0.5 * (lo + hi), 0.5 * max(hi - lo)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+
+
+def _deviation_text(dev: dict[str, Any]) -> str:
+    if dev["kind"] == "late":
+        return f"the car is {dev['delay']:.0f} s late"
+    if dev["kind"] == "brake":
+        what = "stops" if dev["low_speed"] <= 0 else f"slows to {dev['low_speed']:.1f} m/s"
+        return (f"the car brakes at {dev['decel']:.0f} m/s$^2$ at t = {dev['brake_time']:.1f} s, {what}, "
+                f"holds {dev['hold']:.1f} s")
+    return "the car keeps its schedule"
+
+
+# ============================================================================ CLI
+class _Parser(argparse.ArgumentParser):
+    """argparse reporting a usage error on one stderr line (exit status 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from dnfomp_nlp.planners_nlp import FIELD_MODELS, NLP_SOLVERS
+    from dnfomp_nlp.planning import make_config
+    from dnfomp_nlp.scenarios import SCENARIOS
+
+    p = _Parser(prog=PROG, description="Closed-loop replanning while the moving car deviates from its "
+                                       "announced schedule; records, a table and a figure.")
+    p.add_argument("--scenario", required=True,
+                   help=f"{', '.join(SCENARIOS)}, 'all' (every built-in), or a scenario .json / CommonRoad "
+                        ".xml path")
+    p.add_argument("--deviation", default=",".join(DEFAULT_DEVIATIONS),
+                   help=f"comma list of {', '.join(DEVIATIONS)} (default {','.join(DEFAULT_DEVIATIONS)}: "
+                        "separate runs)")
+    p.add_argument("--seeds", default=None, help=f"a count or a comma list (default {DEFAULT_SEEDS}; 1 with "
+                                                  "--quick)")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+    p.add_argument("--vehicle", choices=VEHICLE_MODELS, default="st",
+                   help="the simulated car: CommonRoad single-track with tyre slip (st, default) or the "
+                        "kinematic bicycle of compare.sim")
+    p.add_argument("--method", choices=sorted(NLP_SOLVERS), default="ipopt", help="the replanning NLP solver")
+    p.add_argument("--field-model", choices=FIELD_MODELS, default=make_config("ipopt").field_model,
+                   help="the planner's collision model (default: the planner's default)")
+    p.add_argument("--prediction", choices=PREDICTIONS, default="route-cv",
+                   help="what the planner is told about the cars (default route-cv; 'announced': never "
+                        "updated)")
+    p.add_argument("--prediction-tolerance", type=float, default=LoopSettings.prediction_tolerance,
+                   help="a new prediction goes to the planner when it moved more than this (m)")
+    p.add_argument("--rate", type=float, default=10.0, help="replanning rate, Hz (default 10)")
+    p.add_argument("--latency", action="store_true",
+                   help="the car drives on with the old plan while the planner thinks (its measured wall "
+                        "time) instead of simulated time")
+    p.add_argument("--n-poses", type=int, default=None,
+                   help=f"poses per plan (default {DEFAULT_N_POSES}; {QUICK_N_POSES} with --quick)")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="METHOD.PATH=VALUE",
+                   help="a planner option (e.g. ipopt.loop.replan_refine_steps=10) or one of the paper "
+                        "method's (replan.replan.iterations=50); repeatable")
+    p.add_argument("--quick", action="store_true",
+                   help=f"smoke run: 1 seed, {QUICK_N_POSES} poses, the paper's method with 400 iterations")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default results/replan/<scenario>/)")
+    return p
+
+
+@dataclass
+class Cli:
+    scenarios: list[tuple[str, Scenario]]
+    deviations: list[str]
+    seeds: list[int]
+    settings: RunSettings
+    out: Path | None
+
+
+def _comma_choices(name: str, text: str, choices: Sequence[str]) -> list[str]:
+    items = [x.strip() for x in str(text).split(",") if x.strip()]
+    bad = [x for x in items if x not in choices]
+    if not items or bad or len(set(items)) != len(items):
+        raise ValueError(f"{name} must be a comma list of distinct {', '.join(choices)}; got {text!r}")
+    return items
+
+
+def resolve(args: argparse.Namespace) -> Cli:
+    """Validated settings; ValueError / TypeError / OSError naming the bad input."""
+    from compare.options import split_settings, typed_options
+    from compare.run import parse_seeds
+    from dnfomp_nlp.planning import make_config
+    from dnfomp_nlp.scenario import load_scenario
+    from dnfomp_nlp.scenarios import SCENARIOS
+
+    deviations = _comma_choices("--deviation", args.deviation, DEVIATIONS)
+    variants = tuple(_comma_choices("--variants", args.variants, VARIANTS))
+    seeds = list(range(1 if args.quick else DEFAULT_SEEDS)) if args.seeds is None else parse_seeds(args.seeds)
+    n_poses = args.n_poses if args.n_poses is not None else (QUICK_N_POSES if args.quick else DEFAULT_N_POSES)
+    if not 3 <= n_poses <= 1000:
+        raise ValueError(f"--n-poses must be between 3 and 1000, got {n_poses}")
+    loop = LoopSettings(rate_hz=args.rate, latency=args.latency, prediction=args.prediction,
+                        prediction_tolerance=args.prediction_tolerance)
+    if args.vehicle == "st":
+        from compare.vehicle import commonroad_parameters
+
+        try:
+            commonroad_parameters(2)
+        except ImportError as err:
+            raise ValueError(f"--vehicle st: {err}") from None
+    texts = split_settings(args.settings, [args.method, "replan"])
+    planner_options = typed_options(args.method, {"field_model": args.field_model, **texts[args.method]},
+                                    make_config)
+    planner_options.pop("field_model")
+    paper_texts = dict(texts["replan"])
+    paper_options = typed_options("replan", paper_texts, make_config)
+    if args.quick:
+        paper_options = {**QUICK_PAPER_OPTIONS, **paper_options}
+        make_config("replan", paper_options)
+    if args.scenario == "all":
+        scenarios = [(name, SCENARIOS[name]()) for name in SCENARIOS]
+    else:
+        try:
+            scenario = load_scenario(args.scenario)
+        except (ValueError, TypeError, KeyError) as err:
+            raise ValueError(f"--scenario {args.scenario}: {str(err).splitlines()[0]}") from None
+        label = args.scenario if args.scenario in SCENARIOS else Path(args.scenario).stem
+        scenarios = [(label, scenario)]
+    for label, scenario in scenarios:
+        if not scenario.moving_obstacles and any(d != "none" for d in deviations):
+            raise ValueError(f"--scenario {label}: it has no moving obstacle to deviate")
+    settings = RunSettings(method=args.method, field_model=args.field_model, n_poses=n_poses,
+                           vehicle=args.vehicle, variants=variants,
+                           planner_options=tuple(planner_options.items()),
+                           paper_options=tuple(paper_options.items()), loop=loop)
+    out = args.out
+    for label, _ in scenarios:
+        records.check_writable(_folder(out, label, len(scenarios)))
+    return Cli(scenarios, deviations, seeds, settings, out)
+
+
+def _folder(out: Path | None, label: str, n: int) -> Path:
+    if out is None:
+        return Path("results") / "replan" / label
+    return out / label if n > 1 else out
+
+
+def _settings_dict(s: RunSettings) -> dict[str, Any]:
+    d = dataclasses.asdict(s)
+    d["planner_options"] = dict(s.planner_options)
+    d["paper_options"] = dict(s.paper_options)
+    return records.jsonable(d)
+
+
+def run_scenario(label: str, scenario: Scenario, cli: Cli, log=print) -> dict[str, Any]:
+    """Every (seed, deviation) of one scenario; writes the journal, JSON, table and figure."""
+    folder = _folder(cli.out, label, len(cli.scenarios))
+    folder.mkdir(parents=True, exist_ok=True)
+    journal = folder / "runs.jsonl"
+    journal.write_text("")
+    cases, recs = [], []
+    for kind in cli.deviations:
+        for seed in cli.seeds:
+            case, out = run_case(scenario, seed, kind, cli.settings, label, log=log)
+            cases.append(case)
+            recs += out
+            with open(journal, "a") as fh:
+                for r in out:
+                    fh.write(json.dumps(records.jsonable(r), allow_nan=False) + "\n")
+    doc = {"scenario": scenario.to_dict(), "label": label, "settings": _settings_dict(cli.settings),
+           "seeds": cli.seeds, "deviations": cli.deviations, "cases": cases, "records": recs,
+           "experiment": {"command": " ".join([PROG, *sys.argv[1:]]), "git": records.git_revision(),
+                          "versions": records.package_versions(), "python": sys.version.split()[0]}}
+    records.write_json(folder / "replan.json", doc)
+    records.write_text(folder / "replan.md", f"# {PROG}: {label}\n\n" + table(recs))
+    plot_case_figure(scenario, cases, recs, folder / "replan.png", seed=cli.seeds[0])
+    return doc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cli = resolve(args)
+    except (ValueError, TypeError, OSError) as err:
+        parser.error(str(err).splitlines()[0])
+    import field
+
+    field.set_torch_threads(1)
+    every: list[dict[str, Any]] = []
+    for label, scenario in cli.scenarios:
+        doc = run_scenario(label, scenario, cli)
+        every += doc["records"]
+        folder = _folder(cli.out, label, len(cli.scenarios))
+        print(f"{label}: {folder / 'replan.json'}, {folder / 'replan.md'}, {folder / 'replan.png'}")
+    text = table(every)
+    if len(cli.scenarios) > 1:
+        parent = cli.out if cli.out is not None else Path("results") / "replan"
+        records.write_text(parent / "replan.md", f"# {PROG}\n\n" + text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
