@@ -291,6 +291,32 @@ def _free_start_goal(scenario) -> bool:
                 or collision_reasons(scenario, np.array([[gl.x, gl.y, gl.theta, 0.0]]), include_moving=False))
 
 
+_POINT_DRAWS = 50  # start / goal point draws per map
+
+
+def _draw_ends(rng, road_x, road_y, bounds, hard: bool):
+    """Start and goal road points (and, when ``hard``, lane directions) that pass the cheap
+    conditions, or None: (a, b, dir_a, dir_b); the default mode's directions come later (0)."""
+    a, b = _road_point(rng, road_x, road_y, bounds), _road_point(rng, road_x, road_y, bounds)
+    if a is None or b is None:
+        return None
+    straight = float(np.hypot(*(b.xy() - a.xy())))
+    if not hard:
+        manhattan = float(np.sum(np.abs(b.xy() - a.xy())))
+        return (a, b, 0.0, 0.0) if straight <= 350.0 and manhattan >= 250.0 else None
+    # the goal lies behind the start: the route has to turn around
+    dir_a = float(rng.choice([-1.0, 1.0]))
+    dir_b = float(rng.choice([-1.0, 1.0]))
+    behind = float(np.dot(b.xy() - a.xy(), a.unit() * dir_a))
+    if not (40.0 <= straight <= 200.0 and behind < -0.5 * straight):
+        return None
+    # neither leaving towards a dead end at the map edge nor arriving out of one: only a U-turn in
+    # the road would do there, not what this case is about
+    if _dead_end_ahead(a, dir_a, road_x, road_y) or _dead_end_ahead(b, -dir_b, road_x, road_y):
+        return None
+    return a, b, dir_a, dir_b
+
+
 def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
     from dnfomp_nlp.astar import astar_trajectory
     from dnfomp_nlp.geometry import check_trajectory
@@ -303,25 +329,16 @@ def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
     if len(road_x) < 2 or len(road_y) < 2:
         return None
     blocks = grid_blocks(road_x, road_y, ROAD_WIDTH, bounds)
-    a, b = _road_point(rng, road_x, road_y, bounds), _road_point(rng, road_x, road_y, bounds)
-    if a is None or b is None:
-        return None
-    straight = float(np.hypot(*(b.xy() - a.xy())))
-    if hard:
-        # the goal lies behind the start: the route has to turn around
-        dir_a = float(rng.choice([-1.0, 1.0]))
-        dir_b = float(rng.choice([-1.0, 1.0]))
-        behind = float(np.dot(b.xy() - a.xy(), a.unit() * dir_a))
-        if not (40.0 <= straight <= 200.0 and behind < -0.5 * straight):
-            return None
-        # neither leaving towards a dead end at the map edge nor arriving out of one: only a U-turn
-        # in the road would do there, not what this case is about
-        if _dead_end_ahead(a, dir_a, road_x, road_y) or _dead_end_ahead(b, -dir_b, road_x, road_y):
-            return None
+    # start and goal points: the cheap conditions are redrawn here, on the same map, so that the
+    # redraws of the whole layout go to the expensive ones (routes, the car's timing)
+    for _ in range(_POINT_DRAWS):
+        ends = _draw_ends(rng, road_x, road_y, bounds, hard)
+        if ends is not None:
+            break
     else:
-        manhattan = float(np.sum(np.abs(b.xy() - a.xy())))
-        if straight > 350.0 or manhattan < 250.0:
-            return None
+        return None
+    a, b, dir_a, dir_b = ends
+    if not hard:
         # headings from the grid route between the centre-line points: leave along it, arrive along it
         probe = Scenario(name, bounds, blocks, None, EgoSpec(), StartGoalPose(*a.xy(), 0.0),
                          StartGoalPose(*b.xy(), 0.0), ())
