@@ -892,9 +892,9 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
         else:
             lattice = _lattice_heuristic(clear, ends[1], 1.0 / kappa, cfg.lattice_cell)
     n = int(n_poses)
-    # the output's pose spacing, first from the grid distance (but at most a primitive: wider
-    # spacings are handled after the search, where the real one is known), then from the path
-    chord = min(1.1 * h_start / (n - 1), cfg.step)
+    # the output's pose spacing the search allows for: a primitive's length first, whatever
+    # n_poses is (so that the route does not depend on it), the real spacing in a rerun
+    chord = cfg.step
     first = None
     loose = None  # the first path found, for strict=False
     attempt = 0

@@ -356,7 +356,7 @@ def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
     if not _free_start_goal(static):
         return None
     try:
-        route = initial_trajectory(static, n_poses=200)
+        route = initial_trajectory(static)  # as plan() starts from it
     except ValueError:
         return None
     if hard:
