@@ -87,22 +87,29 @@ class Encoding(nn.Module):
         """``(lo, hi)`` of the inputs the encoding is meant for (parity checks sample there)."""
         raise NotImplementedError
 
-    def freeze(self) -> FrozenEncoding:
+    def freeze(self, n_var: int | None = None) -> FrozenEncoding:
+        """float64 copy; ``n_var``: derivatives with respect to the first n_var inputs only."""
         raise NotImplementedError
 
 
 class FrozenEncoding:
-    """float64 encoding for the exports (see the module docstring for shapes)."""
+    """float64 encoding for the exports (see the module docstring for shapes).
+
+    ``n_var`` (<= n_in): derivatives are taken with respect to the first n_var inputs only (the
+    others are treated as constants); tangents are then ``(K, n_var, nz)`` and curvatures
+    ``(K, n_var, n_var)``.
+    """
 
     n_in: int
     n_features: int
+    n_var: int
 
     def encode(self, x: np.ndarray, with_jac: bool) -> tuple[np.ndarray, np.ndarray | None, Any]:
-        """``z (K, nz)``, tangents ``(K, n_in, nz)`` (or None) and what :meth:`curvature` needs."""
+        """``z (K, nz)``, tangents ``(K, n_var, nz)`` (or None) and what :meth:`curvature` needs."""
         raise NotImplementedError
 
     def curvature(self, dz: np.ndarray, pieces) -> np.ndarray:
-        """``sum_j dz[:, j] * Hess(z_j)`` of each sample, ``(K, n_in, n_in)``."""
+        """``sum_j dz[:, j] * Hess(z_j)`` of each sample, ``(K, n_var, n_var)``."""
         raise NotImplementedError
 
     def casadi(self, xmat: ca.MX) -> ca.MX:
@@ -129,12 +136,12 @@ class _OpsEncoding(Encoding):
         dtype = next(iter(self.parameters()), torch.zeros((), dtype=x.dtype)).dtype
         return self.features(TorchOps(dtype), x.to(dtype), self.params())
 
-    def freeze(self) -> FrozenEncoding:
+    def freeze(self, n_var: int | None = None) -> FrozenEncoding:
         params = {
             k: np.array(v.detach().cpu().numpy(), dtype=np.float64) if torch.is_tensor(v) else v
             for k, v in self.params().items()
         }
-        return _FrozenOps(self.features, params, self.n_in, self.n_features)
+        return _FrozenOps(self.features, params, self.n_in, self.n_features, _n_var(n_var, self.n_in))
 
 
 @dataclass(frozen=True)
@@ -143,12 +150,13 @@ class _FrozenOps(FrozenEncoding):
     params: dict
     n_in: int
     n_features: int
+    n_var: int
 
     def encode(self, x, with_jac):
         if not with_jac:
             return self.formula(NumpyOps(), x, self.params), None, None
-        jet = self.formula(JetOps(), jet_inputs(x), self.params)
-        g, h = jet.full(self.n_in)
+        jet = self.formula(JetOps(), jet_inputs(x, self.n_var), self.params)
+        g, h = jet.full(self.n_var)
         return jet.v, np.ascontiguousarray(np.swapaxes(g, 1, 2)), h
 
     def curvature(self, dz, pieces):
@@ -158,6 +166,14 @@ class _FrozenOps(FrozenEncoding):
         xs = ca.MX.sym("x", self.n_in)
         one = ca.Function("encoding", [xs], [self.formula(CasadiOps(), xs, self.params)])
         return one.map(xmat.size2())(xmat)
+
+
+def _n_var(n_var: int | None, n_in: int) -> int:
+    if n_var is None:
+        return n_in
+    if isinstance(n_var, bool) or int(n_var) != n_var or not 1 <= n_var <= n_in:
+        raise ValueError(f"the number of differentiated inputs must be in 1..{n_in}, got {n_var!r}")
+    return int(n_var)
 
 
 def _harmonics(ops, theta, mult: np.ndarray):
@@ -489,7 +505,9 @@ class GridMapEncoding(Encoding):
         ht = x[:, 2:3] * torch.as_tensor(self.mult, dtype=x.dtype)
         return torch.cat([g, torch.cos(ht), torch.sin(ht)], dim=1)
 
-    def freeze(self):
+    def freeze(self, n_var: int | None = None):
+        if _n_var(n_var, 3) != 3:
+            raise ValueError("a grid map encoding is differentiated with respect to all of x, y, theta")
         grid = np.array(self.grid.detach().cpu().numpy(), dtype=np.float64)
         return _FrozenGrid(self.bounds, self.h, self.cells, self.nodes, grid, self.mult)
 
@@ -504,6 +522,7 @@ class _FrozenGrid(FrozenEncoding):
     mult: np.ndarray  # (H,)
 
     n_in = 3
+    n_var = 3
 
     @property
     def n_features(self):

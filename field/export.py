@@ -88,22 +88,29 @@ def _plain_expression(ff: FrozenField | FrozenNetwork, pmat: ca.MX) -> ca.MX:
 
 def _plain_function(ff: FrozenField | FrozenNetwork, k: int, name: str) -> ca.Function:
     pmat = ca.MX.sym("P", ff.n_in, k)
-    return ca.Function(name, [pmat], [_plain_expression(ff, pmat)], ["P"], ["logits"])
+    pin = pmat
+    if ff.n_var < ff.n_in:  # the same constant rows as the fast form: no derivatives through them
+        pin = ca.vertcat(pmat[: ff.n_var, :], ca.stop_diff(pmat[ff.n_var :, :], 1))
+    return ca.Function(name, [pmat], [_plain_expression(ff, pin)], ["P"], ["logits"])
 
 
 # ---------------------------------------------------------------------------------------------
 # fast form
 
 
-def _jac_sparsity(k: int, d: int = 4) -> ca.Sparsity:
-    """``k x dk``: row i (pose i's logit) depends on columns di..di+d-1 (pose i's inputs)."""
-    rows = np.repeat(np.arange(k), d)
-    return ca.Sparsity.triplet(k, d * k, rows.tolist(), np.arange(d * k).tolist())
+def _jac_sparsity(k: int, d: int = 4, m: int | None = None) -> ca.Sparsity:
+    """``k x dk``: row i (pose i's logit) depends on columns di..di+m-1 (pose i's first m inputs;
+    m = d unless the last inputs are declared constant)."""
+    m = d if m is None else m
+    rows = np.repeat(np.arange(k), m)
+    cols = (d * np.arange(k)[:, None] + np.arange(m)).ravel()
+    return ca.Sparsity.triplet(k, d * k, rows.tolist(), cols.tolist())
 
 
-def _hess_sparsity(k: int, d: int = 4) -> ca.Sparsity:
-    """``(k * dk) x dk``: d vec(J) / d vec(P); entry J[i, di+a] depends on P[b, i] (b < d)."""
-    i, a, b = np.meshgrid(np.arange(k), np.arange(d), np.arange(d), indexing="ij")
+def _hess_sparsity(k: int, d: int = 4, m: int | None = None) -> ca.Sparsity:
+    """``(k * dk) x dk``: d vec(J) / d vec(P); entry J[i, di+a] depends on P[b, i] (a, b < m)."""
+    m = d if m is None else m
+    i, a, b = np.meshgrid(np.arange(k), np.arange(m), np.arange(m), indexing="ij")
     rows = (i + (d * i + a) * k).ravel()
     cols = (d * i + b).ravel()
     return ca.Sparsity.triplet(k * d * k, d * k, rows.tolist(), cols.tolist())
@@ -125,7 +132,7 @@ class _Base(ca.Callback):
 
     def __init__(self, name: str, ev: CachedEvaluator, k: int, in_sp, out_sp, opts: dict | None = None):
         ca.Callback.__init__(self)
-        self.ev, self.k, self.d = ev, k, ev.ff.n_in
+        self.ev, self.k, self.d, self.m = ev, k, ev.ff.n_in, ev.ff.n_var
         self._in_sp, self._out_sp = in_sp, out_sp
         self._children = []  # derivative callbacks must outlive this one
         self.construct(name, dict(opts or {}))
@@ -152,9 +159,9 @@ class _FieldHess(_Base):
     """(P, logits, J) -> (dJ/dP in CasADi's (k*4k) x 4k layout, dJ/dlogits = 0)."""
 
     def __init__(self, name, ev, k, opts=None):
-        dense, d = ca.Sparsity.dense, ev.ff.n_in
-        in_sp = [dense(d, k), dense(1, k), _jac_sparsity(k, d)]
-        out_sp = [_hess_sparsity(k, d), ca.Sparsity(k * d * k, k)]
+        dense, d, m = ca.Sparsity.dense, ev.ff.n_in, ev.ff.n_var
+        in_sp = [dense(d, k), dense(1, k), _jac_sparsity(k, d, m)]
+        out_sp = [_hess_sparsity(k, d, m), ca.Sparsity(k * d * k, k)]
         super().__init__(name, ev, k, in_sp, out_sp, opts)
 
     def eval_buffer(self, arg, res):
@@ -168,11 +175,11 @@ class _FieldJac(_Base):
     """(P, logits) -> J, the k x dk block-row Jacobian of the logits."""
 
     def __init__(self, name, ev, k, opts=None):
-        dense, d = ca.Sparsity.dense, ev.ff.n_in
-        super().__init__(name, ev, k, [dense(d, k), dense(1, k)], [_jac_sparsity(k, d)], opts)
+        dense, d, m = ca.Sparsity.dense, ev.ff.n_in, ev.ff.n_var
+        super().__init__(name, ev, k, [dense(d, k), dense(1, k)], [_jac_sparsity(k, d, m)], opts)
 
     def eval_buffer(self, arg, res):
-        # nonzero of column di+a is grad[i, a]: row-major flattening of (k, d)
+        # nonzero of column di+a is grad[i, a]: row-major flattening of (k, m)
         _write(res[0], self.ev.grad(_poses_from(arg[0], self.d)))
         return 0
 
@@ -188,7 +195,9 @@ class _FieldJac(_Base):
         return True
 
     def get_jac_sparsity(self, oind, iind, symmetric):
-        return _hess_sparsity(self.k, self.d) if iind == 0 else ca.Sparsity(self.k * self.d * self.k, self.k)
+        if iind == 0:
+            return _hess_sparsity(self.k, self.d, self.m)
+        return ca.Sparsity(self.k * self.d * self.k, self.k)
 
 
 class _FieldValue(_Base):
@@ -221,7 +230,7 @@ class _FieldValue(_Base):
         return True
 
     def get_jac_sparsity(self, oind, iind, symmetric):
-        return _jac_sparsity(self.k, self.d)
+        return _jac_sparsity(self.k, self.d, self.m)
 
 
 def _pin(obj) -> None:
@@ -251,7 +260,11 @@ def function_name(model: CollisionField | FieldNetwork) -> str:
 
 
 def to_casadi(
-    model: CollisionField | FieldNetwork, k: int, form: str = "fast", smooth_relu: float | bool | None = None
+    model: CollisionField | FieldNetwork,
+    k: int,
+    form: str = "fast",
+    smooth_relu: float | bool | None = None,
+    n_var: int | None = None,
 ) -> ca.Function:
     """CasADi function ``P (d x k) -> logits (1 x k)`` from a snapshot of the model's weights.
 
@@ -262,12 +275,16 @@ def to_casadi(
         form: "fast" (batched float64 callbacks, exact Jacobian and Hessian) or "plain" (MX graph).
         smooth_relu: for a ReLU network, evaluate softplus of this beta (1 / units of the
             pre-activation) in place of each ReLU (True: beta 5); None exports the trained activation.
+        n_var: a FieldNetwork's derivatives only with respect to its first n_var input rows; the
+            others are declared constant (structurally zero derivatives). For the pair field, 3: the
+            sizes are then NLP parameters or constants, and the Jacobian and Hessian cost 2-3x
+            less. Only for rows nothing differentiates with respect to. Default: all rows.
     """
     if form not in FORMS:
         raise ValueError(f"unknown form {form!r}; choose one of {sorted(FORMS)}")
     if int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer number of poses, got {k!r}")
-    ff = freeze(model, smooth_relu)
+    ff = freeze(model, smooth_relu, n_var)
     if form == "fast":
         return _fast_function(ff, int(k), function_name(model), smooth_relu)
     return _plain_function(ff, int(k), function_name(model))
@@ -279,7 +296,7 @@ def _same_architecture(ff, old) -> bool:
     if not all(a.shape == b.shape for a, b in zip(ff.weights, old.weights, strict=True)):
         return False
     if isinstance(ff, FrozenNetwork):
-        return type(ff.encoding) is type(old.encoding) and ff.n_in == old.n_in
+        return type(ff.encoding) is type(old.encoding) and ff.n_in == old.n_in and ff.n_var == old.n_var
     return (
         (ff.fourier is None) == (old.fourier is None)
         and (ff.fourier is None or ff.fourier.shape == old.fourier.shape)
@@ -297,7 +314,7 @@ def refresh_casadi(fun: ca.Function, model: CollisionField | FieldNetwork) -> No
     """
     if not isinstance(fun, _FieldValue):
         raise ValueError("only a fast-form export (to_casadi(..., form='fast')) can be refreshed in place")
-    ff = freeze(model, fun.smooth_relu)
+    ff = freeze(model, fun.smooth_relu, fun.ev.ff.n_var if isinstance(fun.ev.ff, FrozenNetwork) else None)
     if not _same_architecture(ff, fun.ev.ff):
         raise ValueError("refresh_casadi needs a model with the architecture the export was made from")
     fun.ev.set_field(ff)
@@ -363,6 +380,7 @@ def check_field_parity(
     tol: float = PARITY_TOL,
     functions: dict[str, ca.Function] | None = None,
     smooth_relu: float | bool | None = None,
+    n_var: int | None = None,
 ) -> dict[str, float]:
     """Compare torch (float64 copy, autograd) with the CasADi exports on random samples.
 
@@ -375,6 +393,8 @@ def check_field_parity(
         functions: exports to check instead of fresh ``to_casadi(model, k, form, smooth_relu)`` ones,
             by form name (lets a caller check a function it already holds).
         smooth_relu: the export's ReLU substitution (see :func:`to_casadi`); torch gets the same.
+        n_var: exports differentiated with respect to the first n_var inputs only (see
+            :func:`to_casadi`): those derivatives are compared, the others must be zero.
 
     Returns:
         ``{"<form>_value": max |diff|, "<form>_grad": ..., "<form>_hess": ..., "fast_hess_vs_plain":
@@ -385,7 +405,7 @@ def check_field_parity(
     """
     if n < 1 or k < 1:
         raise ValueError(f"n and k must be positive, got n={n}, k={k}")
-    funs = {form: to_casadi(model, k, form, smooth_relu) for form in FORMS}
+    funs = {form: to_casadi(model, k, form, smooth_relu, n_var) for form in FORMS}
     funs.update(functions or {})
     unknown = set(funs) - set(FORMS)
     if unknown:
@@ -393,7 +413,11 @@ def check_field_parity(
     n_calls = -(-n // k)
     poses = _random_poses(model, n_calls * k, seed)
     d = poses.shape[1]
+    m = d if n_var is None else int(n_var)
     ref_val, ref_grad, ref_hess = _torch_derivatives(torch_reference(model, smooth_relu), poses)
+    ref_grad[:, m:] = 0.0  # constant rows carry no derivatives
+    ref_hess[:, m:, :] = 0.0
+    ref_hess[:, :, m:] = 0.0
     report: dict[str, float] = {}
     blocks: dict[str, list[np.ndarray]] = {}
     for form, fun in funs.items():

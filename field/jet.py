@@ -30,7 +30,7 @@ class Jet:
     """
 
     __slots__ = ("v", "g", "h", "idx")
-    __array_priority__ = 100  # numpy arrays on the left defer to Jet's reflected operators
+    __array_ufunc__ = None  # ``ndarray op Jet`` defers to Jet's reflected operators
 
     def __init__(self, v: np.ndarray, g: np.ndarray, h: np.ndarray, idx: tuple[int, ...]):
         self.v, self.g, self.h, self.idx = v, g, h, idx
@@ -45,12 +45,13 @@ class Jet:
         """Gradient and Hessian with respect to the inputs ``idx`` (a superset of ``self.idx``)."""
         if idx == self.idx:
             return self.g, self.h
-        pos = [idx.index(i) for i in self.idx]
         k, n = self.v.shape
         g = np.zeros((k, n, len(idx)))
         h = np.zeros((k, n, len(idx), len(idx)))
-        g[:, :, pos] = self.g
-        h[:, :, np.array(pos)[:, None], np.array(pos)[None, :]] = self.h
+        if self.idx:
+            pos = np.array([idx.index(i) for i in self.idx], dtype=np.int64)
+            g[:, :, pos] = self.g
+            h[:, :, pos[:, None], pos[None, :]] = self.h
         return g, h
 
     def full(self, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -98,8 +99,14 @@ class Jet:
 
     def __truediv__(self, o):
         if isinstance(o, Jet):
-            return self * o.apply(lambda y: (1 / y, -1 / y**2, 2 / y**3))
+            return self * o.reciprocal()
         return self * (1.0 / np.asarray(o, dtype=np.float64))
+
+    def __rtruediv__(self, o):
+        return self.reciprocal() * o
+
+    def reciprocal(self) -> Jet:
+        return self.apply(lambda y: (1 / y, -1 / y**2, 2 / y**3))
 
     # -- element-wise functions ---------------------------------------------------------------
     def apply(self, fn) -> Jet:
@@ -200,8 +207,20 @@ class TorchOps(Ops):
         return torch.sqrt(x)
 
 
+def _as_jet(p, k: int) -> Jet:
+    """A constant ``(K, n)`` array as a jet with no inputs."""
+    if isinstance(p, Jet):
+        return p
+    v = np.broadcast_to(np.asarray(p, dtype=np.float64), (k, np.shape(p)[-1]))
+    return Jet(v, np.zeros(v.shape + (0,)), np.zeros(v.shape + (0, 0)), ())
+
+
+def _unary(x, jet_fn, np_fn):
+    return x.apply(jet_fn) if isinstance(x, Jet) else np_fn(x)
+
+
 class JetOps(Ops):
-    """Batched float64 jets (see :class:`Jet`)."""
+    """Batched float64 jets (see :class:`Jet`); inputs that are constants stay plain arrays."""
 
     def col(self, x, i):
         return x[i]
@@ -210,6 +229,8 @@ class JetOps(Ops):
         return np.asarray(values, dtype=np.float64).reshape(1, -1)
 
     def cat(self, parts):
+        k = max(p.v.shape[0] if isinstance(p, Jet) else np.shape(p)[0] for p in parts)
+        parts = [_as_jet(p, k) for p in parts]
         idx = tuple(sorted(set().union(*(p.idx for p in parts))))
         gh = [p.on(idx) for p in parts]
         return Jet(
@@ -220,19 +241,20 @@ class JetOps(Ops):
         )
 
     def linear(self, x, w):
-        return x.linear(np.asarray(w, dtype=np.float64))
+        w = np.asarray(w, dtype=np.float64)
+        return x.linear(w) if isinstance(x, Jet) else x @ w.T
 
     def sin(self, x):
-        return x.apply(_sin)
+        return _unary(x, _sin, np.sin)
 
     def cos(self, x):
-        return x.apply(_cos)
+        return _unary(x, _cos, np.cos)
 
     def tanh(self, x):
-        return x.apply(_tanh)
+        return _unary(x, _tanh, np.tanh)
 
     def sqrt(self, x):
-        return x.apply(_sqrt)
+        return _unary(x, _sqrt, np.sqrt)
 
 
 class CasadiOps(Ops):
@@ -263,6 +285,8 @@ class CasadiOps(Ops):
         return ca.sqrt(x)
 
 
-def jet_inputs(x: np.ndarray) -> list[Jet]:
-    """The columns of ``x (K, d)`` as jets for :class:`JetOps` (``ops.col(inputs, i)``)."""
-    return [Jet.variable(x, i) for i in range(x.shape[1])]
+def jet_inputs(x: np.ndarray, n_var: int | None = None) -> list:
+    """The columns of ``x (K, d)`` for :class:`JetOps` (``ops.col(inputs, i)``): the first ``n_var``
+    (default all) as jets, the others as constant ``(K, 1)`` arrays (no derivatives carried)."""
+    n_var = x.shape[1] if n_var is None else n_var
+    return [Jet.variable(x, i) if i < n_var else x[:, i : i + 1] for i in range(x.shape[1])]

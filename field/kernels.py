@@ -70,6 +70,7 @@ class FrozenField:
         return [(c, self.fourier[:, j] * self.scale[j]) for j, c in enumerate(cols)]
 
     n_in = 4
+    n_var = 4
 
     def encode(self, p: np.ndarray, with_jac: bool):
         return _encode(self, p, with_jac)
@@ -94,6 +95,11 @@ class FrozenNetwork:
     def n_in(self) -> int:
         return self.encoding.n_in
 
+    @property
+    def n_var(self) -> int:
+        """Derivatives are taken with respect to the first n_var inputs (the others are constants)."""
+        return self.encoding.n_var
+
     def encode(self, x: np.ndarray, with_jac: bool):
         return self.encoding.encode(x, with_jac)
 
@@ -106,19 +112,20 @@ def _f64(t) -> np.ndarray:
 
 
 def freeze(
-    model: CollisionField | FieldNetwork, smooth_relu: float | bool | None = None
+    model: CollisionField | FieldNetwork, smooth_relu: float | bool | None = None, n_var: int | None = None
 ) -> FrozenField | FrozenNetwork:
     """Copy the model's parameters into a float64 :class:`FrozenField` / :class:`FrozenNetwork`.
 
     ``smooth_relu``: evaluate a ReLU network with softplus of this beta instead (see
-    :func:`field.activations.smoothed`); None keeps the trained activation.
+    :func:`field.activations.smoothed`); None keeps the trained activation. ``n_var``: take
+    derivatives with respect to the first n_var inputs only (a FieldNetwork; default all).
     """
     act = smoothed(model.act, smooth_relu)
     weights = tuple(_f64(lin.weight) for lin in model.layers)
     if isinstance(model, FieldNetwork):
         return FrozenNetwork(
             act=act,
-            encoding=model.encoding.freeze(),
+            encoding=model.encoding.freeze(n_var),
             weights=weights,
             weights_t=tuple(np.ascontiguousarray(w.T) for w in weights),
             biases=tuple(_f64(lin.bias) for lin in model.layers),
@@ -127,6 +134,8 @@ def freeze(
         )
     if not isinstance(model, CollisionField):
         raise TypeError(f"model must be a CollisionField or FieldNetwork, got {type(model).__name__}")
+    if n_var not in (None, 4):
+        raise ValueError("a CollisionField is differentiated with respect to all of x, y, theta, t")
     return FrozenField(
         act=act,
         centre=tuple(float(c) for c in model.centre),

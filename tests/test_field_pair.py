@@ -221,3 +221,25 @@ def test_config_validation():
     with pytest.raises(TypeError, match="PairEncoding"):
         PairField(field.encodings.GridMapEncoding(bounds=(0, 0, 10, 10)))
     assert math.isclose(PairTrainConfig.from_dict({"boundary_sigmas": [0.1]}).boundary_sigmas[0], 0.1)
+
+
+def test_sizes_as_constants_export_declares_only_pose_derivatives():
+    model = load_pair_field()
+    report = field.check_field_parity(model, n=100, k=50, n_var=3)
+    assert report["max"] <= 1e-6
+    k = 20
+    fast = field.to_casadi(model, k, "fast", n_var=3)
+    full = field.to_casadi(model, k, "fast")
+    pmat = ca.MX.sym("P", 7, k)
+    x0 = _samples(k, seed=8).T
+    jac_c = ca.Function("j", [pmat], [ca.jacobian(fast(pmat), pmat)])(x0)
+    jac_f = np.asarray(ca.densify(ca.Function("j", [pmat], [ca.jacobian(full(pmat), pmat)])(x0)))
+    assert jac_c.nnz() == 3 * k
+    dense = np.asarray(ca.densify(jac_c))
+    for i in range(k):
+        np.testing.assert_allclose(dense[i, 7 * i : 7 * i + 3], jac_f[i, 7 * i : 7 * i + 3], atol=1e-9)
+        assert np.all(dense[i, 7 * i + 3 : 7 * i + 7] == 0) and np.any(jac_f[i, 7 * i + 3 : 7 * i + 7] != 0)
+    hess = ca.Function("h", [pmat], [ca.hessian(ca.sum2(fast(pmat)), pmat)[0]])(x0)
+    assert hess.nnz() <= 9 * k
+    with pytest.raises(ValueError, match="differentiated inputs"):
+        field.to_casadi(model, k, n_var=8)
