@@ -37,6 +37,7 @@ import json
 import os
 import sys
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -304,6 +305,7 @@ def plan_sweep(groups: Sequence[Group], s: Settings) -> Plan:
     from dnfomp_nlp.planning import make_config
 
     configs = {m: make_config(m, s.options[m]) for m in s.methods}
+    sweep_id = uuid.uuid4().hex
     out = Plan([], {}, {}, {}, {})
     for group in groups:
         scen, inits, times, failed = {}, {}, {}, []
@@ -327,7 +329,7 @@ def plan_sweep(groups: Sequence[Group], s: Settings) -> Plan:
                     index=len(out.specs), label=group.label, scenario=scenario, method=method, seed=seed,
                     n_poses=s.n_poses, options=s.options[method], initial=inits[scenario.name],
                     key=settings_key(scenario, method, seed, s.n_poses, configs[method]),
-                    keep_field=seed == s.seeds[0]))
+                    keep_field=seed == s.seeds[0], sweep_id=sweep_id))
     return out
 
 

@@ -58,6 +58,7 @@ class RunSpec:
     initial: Any
     key: str
     keep_field: bool = False
+    sweep_id: str = ""  # the sweep it belongs to (a Dask worker drops the runs of a cancelled sweep)
 
 
 @dataclass
@@ -77,6 +78,15 @@ Sink = Callable[[Outcome], None]
 # worker does not: the next sweep must find it working)
 _POOL_WORKER = False
 _STOPPED = False
+# sweeps interrupted by Ctrl-C, as told to a (long-lived) Dask worker by cancel_sweep
+_CANCELLED_SWEEPS: set[str] = set()
+
+
+def cancel_sweep(sweep_id: str) -> None:
+    """Run on a Dask worker after Ctrl-C: runs of ``sweep_id`` that start later do nothing, and the
+    running ones are asked to stop (``formulations.interrupt``)."""
+    _CANCELLED_SWEEPS.add(sweep_id)
+    interrupt.request()
 
 
 def execute(spec: RunSpec) -> Outcome | None:
@@ -85,7 +95,7 @@ def execute(spec: RunSpec) -> Outcome | None:
     Returns None (nothing recorded) in a worker process that was interrupted before this run began.
     """
     global _STOPPED
-    if _STOPPED:
+    if _STOPPED or (spec.sweep_id and spec.sweep_id in _CANCELLED_SWEEPS):
         return None
     from dnfomp_nlp.planning import plan, problem_from_scenario
     from formulations.problem import trajectory_cost
@@ -291,7 +301,7 @@ def run_dask(specs: Sequence[RunSpec], sink: Sink, client) -> bool:
 
     if not specs:
         return False
-    futures = {client.submit(execute, spec, pure=False, key=f"dnfomp-run-{spec.index}-{spec.key}"): spec
+    futures = {client.submit(execute, spec, pure=False, key=f"dnfomp-run-{spec.sweep_id}-{spec.index}"): spec
                for spec in specs}
     slots = _slots_by_worker(client, len(specs))
     try:
@@ -299,8 +309,11 @@ def run_dask(specs: Sequence[RunSpec], sink: Sink, client) -> bool:
             _dask_collect(future, futures[future], sink, client, slots, len(specs))
         return False
     except KeyboardInterrupt:
+        # the workers drop this sweep's runs that have not started and stop the running ones, whose
+        # "interrupted" records are awaited; the others come back as None at once
         running = [f for f in futures if not f.done()]
-        client.run(interrupt.request)
+        for sweep_id in {spec.sweep_id for spec in specs}:
+            client.run(cancel_sweep, sweep_id)
         try:
             for future in as_completed(running, timeout=INTERRUPT_GRACE_S):
                 _dask_collect(future, futures[future], sink, client, slots, len(specs))

@@ -239,3 +239,28 @@ def test_sigint_stops_a_sweep_on_worker_processes(tmp_path):
     # the two runs in progress report themselves interrupted; the third never started: not recorded
     assert statuses == ["interrupted", "interrupted"], statuses
     assert all(r["jobs_on_host"] == 2 for r in doc["runs"])
+
+
+@pytest.mark.slow
+def test_sigint_stops_a_sweep_on_a_dask_cluster_which_keeps_working(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    from compare.run import main
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  env={"OMP_NUM_THREADS": "1"}) as cluster:
+        address = cluster.scheduler_address
+        code, err, _, end_s, _ = _interrupt_in(
+            "compare.sweep:run_dask",
+            [*QUICK, "--seeds", "3", "--methods", "adam", "--set", "adam.iterations=100000",
+             "--dask", address, "--out", str(tmp_path / "stopped")], delay=10.0)
+        assert code == 130, err
+        assert end_s < 15.0
+        doc = json.loads((tmp_path / "stopped" / "results.json").read_text())
+        assert doc["complete"] is False
+        # the two runs in progress stopped at the workers' next Adam iteration; the third never ran
+        assert [r["status"] for r in doc["runs"]] == ["interrupted", "interrupted"]
+        # the same cluster runs the next sweep (no stale interrupt, no leftover task)
+        assert main([*QUICK, "--methods", "adam", "--n-poses", "20", "--set", "adam.iterations=20", "--dask",
+                     address, "--out", str(tmp_path / "next")]) == 0
+        runs = json.loads((tmp_path / "next" / "results.json").read_text())["runs"]
+        assert [r["finished"] for r in runs] == [True]
