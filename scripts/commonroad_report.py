@@ -117,10 +117,9 @@ def export(result, scenario, info) -> tuple[object, object, str]:
     return states, centres, "ks fit"
 
 
-def run_one(path: Path, scenario, info, method: str, seed: int, out: Path) -> tuple[dict, dict]:
-    """One row of the report and what the figure needs (exported centres, verdict)."""
-    row = _blank(path, method, seed)
-    row["scenario"] = info["scenario_id"]
+def run_one(row: dict, path: Path, scenario, info, method: str, seed: int, out: Path) -> dict:
+    """Fill ``row`` (a ``_blank`` row) step by step, so that a step that raises leaves the earlier
+    ones; returns what the figure needs (exported centres, verdict)."""
     t0 = time.perf_counter()
     result = plan(scenario, method=method, seed=seed)
     row.update(
@@ -165,7 +164,7 @@ def run_one(path: Path, scenario, info, method: str, seed: int, out: Path) -> tu
     for p in PARTS:
         part = verdict["parts"].get(p)
         row[f"cr_{p}"] = "" if part is None else bool(part["ok"])
-    return row, {"centres": centres, "verdict": verdict}
+    return {"centres": centres, "verdict": verdict}
 
 
 def _journal(out: Path, row: dict) -> None:
@@ -193,15 +192,13 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
     rows, shown = [], {}
     for method in methods:
         for seed in seeds:
+            row = _blank(path, method, seed) | {"scenario": info["scenario_id"]}
             try:
-                row, data = run_one(path, scenario, info, method, seed, out)
+                data = run_one(row, path, scenario, info, method, seed, out)
                 if seed == seeds[0]:
                     shown[method] = data
             except Exception as err:  # noqa: BLE001
-                row = _blank(path, method, seed) | {
-                    "scenario": info["scenario_id"],
-                    "error": f"{type(err).__name__}: {err}",
-                }
+                row["error"] = f"{type(err).__name__}: {err}"
                 if not isinstance(err, ValueError):  # a ValueError says what it is; others need a trace
                     traceback.print_exc(limit=3)
             rows.append(row)
