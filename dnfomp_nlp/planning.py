@@ -25,6 +25,7 @@ from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from formulations import interrupt
 from formulations.problem import residuals
 from formulations.status import Status
 
@@ -230,11 +231,13 @@ def plan(
     scenario = _check_args(scenario, seed, n_poses, initial)
     config = make_config(method, options)
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    initial = initial_path(scenario, int(n_poses)) if initial is None else initial
-    timings["initial_path"] = time.perf_counter() - t0
-    out = METHODS[method].run(scenario, initial, int(seed), config)
-    return verified_result(scenario, method, int(seed), initial, out, config, timings, t_start)
+    # Ctrl-C raises KeyboardInterrupt even where CasADi swallows it (while it builds a function)
+    with interrupt.noting():
+        t0 = time.perf_counter()
+        initial = initial_path(scenario, int(n_poses)) if initial is None else initial
+        timings["initial_path"] = time.perf_counter() - t0
+        out = METHODS[method].run(scenario, initial, int(seed), config)
+        return verified_result(scenario, method, int(seed), initial, out, config, timings, t_start)
 
 
 def verified_result(

@@ -119,6 +119,9 @@ class EgoSpec:
     def __post_init__(self) -> None:
         for key in ("length", "width", "wheelbase", "max_curvature", "desired_speed"):
             object.__setattr__(self, key, _positive(f"ego.{key}", getattr(self, key)))
+        for key, (hi, unit) in _EGO_PLAUSIBLE.items():
+            if getattr(self, key) > hi:
+                raise ValueError(f"ego.{key} must be in (0, {hi:g}] {unit}, got {getattr(self, key)!r}")
         rear = _finite("ego.rear_axle", self.rear_axle)
         if not 0.0 <= rear <= 0.5 * self.length:
             raise ValueError(f"ego.rear_axle must be in [0, length / 2] m, got {self.rear_axle!r}")
@@ -156,6 +159,10 @@ class EgoSpec:
 
 
 _EGO_REQUIRED = frozenset({"length", "width", "wheelbase", "max_curvature", "desired_speed"})
+#: plausible upper bounds of a road vehicle (a value beyond is a unit mistake, not a car): sizes of a
+#: long truck, a turning radius of 0.5 m, 250 km/h
+_EGO_PLAUSIBLE = {"length": (30.0, "m"), "width": (5.0, "m"), "wheelbase": (20.0, "m"),
+                  "max_curvature": (2.0, "1/m"), "desired_speed": (70.0, "m/s")}
 
 
 @dataclass(frozen=True)

@@ -93,8 +93,6 @@ def test_bad_scenario_json(change, needle, capsys, tmp_path):
     _bad(["--scenario", _scenario_file(tmp_path, "bad", change), *BASE], capsys, tmp_path / "out", needle)
 
 
-@pytest.mark.xfail(reason="the lead's Scenario check: a plausible bound on ego.desired_speed (1e6 m/s runs "
-                          "today and ends in NaN gradients)", strict=False)
 def test_an_implausible_speed_is_bad_input(tmp_path):
     from dnfomp_nlp.scenario import load_scenario
 
