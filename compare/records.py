@@ -64,9 +64,10 @@ PACKAGES = ("numpy", "torch", "casadi", "osqp", "scipy", "shapely", "matplotlib"
 def run_record(result: Any, scenario_name: str | None = None, cost: float | None = None) -> dict[str, Any]:
     """The JSON record of one ``dnfomp_nlp.planning.PlanResult``.
 
-    Keys: scenario, method, seed, status, finished (True), converged, collision_free, first_collision,
-    min_clearance_static, min_clearance_moving (m), metrics, residuals, timings (s), iterations,
-    objective (the method's own), cost (``formulations.problem.trajectory_cost`` of the final
+    Keys: scenario, method, seed, status (the plan's verdict, ``dnfomp_nlp.planning.PLAN_STATUSES``),
+    solver_status (the solver's own), goal_misses, finished (True), converged, collision_free,
+    first_collision, min_clearance_static, min_clearance_moving (m), metrics, residuals, timings (s),
+    iterations, objective (the method's own), cost (``formulations.problem.trajectory_cost`` of the final
     trajectory, the same for every method; None when not given), rounds, message, trajectory
     ({"x", "y", "theta", "t"} lists, m / rad / s).
     """
@@ -76,6 +77,8 @@ def run_record(result: Any, scenario_name: str | None = None, cost: float | None
         "method": result.method,
         "seed": int(result.seed),
         "status": str(result.status),
+        "solver_status": str(result.solver_status),
+        "goal_misses": list(result.goal_misses),
         "finished": True,
         "converged": bool(result.converged),
         "collision_free": bool(report.collision_free),
@@ -145,6 +148,12 @@ def flat_row(record: dict[str, Any]) -> dict[str, Any]:
     }
     for key in SCALAR_KEYS[4:]:
         row[key] = _number(record.get(key))
+    row["solved"] = 1.0 if record["status"] == "solved" else 0.0
+    row["solver_status"] = record.get("solver_status", "")
+    verdict = record.get("commonroad")
+    if verdict is not None:  # CommonRoad's own checker on the run's solution file
+        row["commonroad.accepted"] = _number(verdict.get("accepted"))
+        row["commonroad.failed"] = ",".join(verdict.get("failed") or [])
     for group, keys in (("metrics", METRIC_KEYS), ("residuals", RESIDUAL_KEYS), ("timings", TIMING_KEYS)):
         values = record.get(group) or {}
         for key in keys:

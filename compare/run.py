@@ -295,18 +295,20 @@ def settings_key(scenario, method: str, seed: int, n_poses: int, config: Any) ->
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def plan_sweep(groups: Sequence[Group], s: Settings) -> Plan:
-    """The runs of every group, with the A* starts computed now.
+def plan_sweep(groups: Sequence[Group], s: Settings, folders: Sequence[Path] | None = None) -> Plan:
+    """The runs of every group, with the initial paths (``dnfomp_nlp.planning.initial_path``) computed now.
 
-    A fixed scenario without an A* route raises ValueError (bad input, before any run); a
-    ``random`` seed whose map or route fails becomes an ``error`` record for every method.
+    A fixed scenario without an initial path raises ValueError (bad input, before any run); a
+    ``random`` seed whose map fails becomes an ``error`` record, one without a path a ``no_path``
+    record, for every method. folders: each group's output folder; a CommonRoad scenario's runs write
+    their solution files to its ``solutions/`` (and are judged by CommonRoad's checker).
     """
-    from dnfomp_nlp.astar import astar_trajectory
-    from dnfomp_nlp.planning import make_config
+    from dnfomp_nlp.planning import NoPathError, initial_path, make_config
 
     configs = {m: make_config(m, s.options[m]) for m in s.methods}
     sweep_id = uuid.uuid4().hex
     out = Plan([], {}, {}, {}, {})
+    folder_of = dict(zip((g.label for g in groups), folders, strict=True)) if folders is not None else {}
     for group in groups:
         scen, inits, times, failed = {}, {}, {}, []
         out.scenarios[group.label], out.initials[group.label] = scen, inits
@@ -316,20 +318,25 @@ def plan_sweep(groups: Sequence[Group], s: Settings) -> Plan:
                 scenario = group.scenario_for(seed)
                 if scenario.name not in inits:
                     t0 = time.perf_counter()
-                    inits[scenario.name] = astar_trajectory(scenario, n_poses=s.n_poses)
+                    inits[scenario.name] = initial_path(scenario, s.n_poses)
                     times[scenario.name] = time.perf_counter() - t0
                     scen[scenario.name] = scenario
             except (ValueError, MemoryError) as err:
                 if group.shared:
-                    raise ValueError(f"scenario {group.label!r}: no A* start: {_one_line(err)}") from None
-                failed += [records.failed_record(group.label, m, seed, err) for m in s.methods]
+                    raise ValueError(f"scenario {group.label!r}: no initial path: {_one_line(err)}") from None
+                status = "no_path" if isinstance(err, NoPathError) else records.ERROR_STATUS
+                failed += [records.failed_record(group.label, m, seed, err, status=status) for m in s.methods]
                 continue
+            source = scenario.source or ""
+            solutions = None
+            if group.label in folder_of and source.split("#")[0].lower().endswith(".xml"):
+                solutions = str(folder_of[group.label] / "solutions")
             for method in s.methods:
                 out.specs.append(sweep.RunSpec(
                     index=len(out.specs), label=group.label, scenario=scenario, method=method, seed=seed,
                     n_poses=s.n_poses, options=s.options[method], initial=inits[scenario.name],
                     key=settings_key(scenario, method, seed, s.n_poses, configs[method]),
-                    keep_field=seed == s.seeds[0], sweep_id=sweep_id))
+                    keep_field=seed == s.seeds[0], sweep_id=sweep_id, solutions_dir=solutions))
     return out
 
 
@@ -339,6 +346,10 @@ def prepare_folder(folder: Path, resume: bool) -> dict[str, dict[str, Any]]:
     stale = [folder / name for name in OUTPUT_FILES if (folder / name).exists()]
     for path in stale:
         path.unlink()
+    solutions = sorted((folder / "solutions").glob("solution*.xml")) if not resume else []
+    for path in solutions:  # an earlier run's CommonRoad solution files
+        path.unlink()
+    stale += solutions
     journal = folder / records.JOURNAL
     if not resume:
         if journal.exists():
@@ -567,7 +578,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             records.check_writable(folder)
         if s.dask:
             client = sweep.connect(s.dask)
-        sweep_plan = plan_sweep(groups, s)  # the A* starts: a scenario without a route is bad input
+        sweep_plan = plan_sweep(groups, s, folders)  # initial paths: a scenario without one is bad input
     except (ValueError, TypeError, OSError, MemoryError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         _close(client)

@@ -59,6 +59,7 @@ class RunSpec:
     key: str
     keep_field: bool = False
     sweep_id: str = ""  # the sweep it belongs to (a Dask worker drops the runs of a cancelled sweep)
+    solutions_dir: str | None = None  # a CommonRoad scenario: write the run's solution file here and check it
 
 
 @dataclass
@@ -111,6 +112,8 @@ def execute(spec: RunSpec) -> Outcome | None:
             cost = trajectory_cost(result.trajectory.poses, problem_from_scenario(spec.scenario,
                                                                                   result.trajectory.n))
             record = records.run_record(result, name, cost=cost)
+            if spec.solutions_dir is not None:
+                record["commonroad"] = commonroad_verdict(result, spec)
             trace = [dict(row) for row in result.trace]
             if spec.keep_field and result.field is not None:
                 blob = field_to_bytes(result.field)
@@ -124,6 +127,24 @@ def execute(spec: RunSpec) -> Outcome | None:
     record["run_key"] = spec.key
     record["host"] = platform.node()
     return Outcome(spec.index, record, trace, blob, _dask_worker())
+
+
+def commonroad_verdict(result: Any, spec: RunSpec) -> dict[str, Any]:
+    """Write the run's CommonRoad solution file (``dnfomp_nlp.commonroad.write_solution``) and judge it
+    with CommonRoad's own checker (``check_solution``): a JSON-able verdict with the file's name."""
+    from dnfomp_nlp.commonroad import check_solution, write_solution
+
+    path = spec.scenario.source.split("#")[0]
+    try:
+        file = write_solution(result, path, spec.solutions_dir, scenario=spec.scenario,
+                              tag=f"{spec.method}_seed{spec.seed}",
+                              computation_time=float(result.timings.get("total", 0.0)))
+    except Exception as err:  # noqa: BLE001 - a plan that cannot become a solution file is recorded as such
+        reason = f"{type(err).__name__}: {err}"
+        return {"available": True, "accepted": False, "failed": ["export"], "reason": reason}
+    verdict = check_solution(file, path)
+    keep = ("available", "accepted", "failed", "reason", "infeasible_step")
+    return {"solution_file": Path(file).name, **{k: verdict.get(k) for k in keep}}
 
 
 def _dask_worker() -> str | None:

@@ -1,5 +1,8 @@
 """Tables in the shape of the paper's Table III, from flat run rows (``records.flat_row``).
 
+"solved" counts the plans whose verdict (``PlanResult.status``) is solved: converged, collision-free by
+the exact geometry with the moving obstacles, and in the goal region.
+
 Each cell is the median over seeds with the range ``[min, max]`` when the seeds differ. Runs that
 raised or were interrupted carry NaN and drop out of the medians; the counts (collision-free,
 converged) are over every seed, failed ones included, so nothing disappears silently.
@@ -61,6 +64,7 @@ PAPER_COLUMNS: tuple[Column, ...] = (
     Column("AOL", _key("metrics.aol"), "{:.3g}"),
 )
 CHECK_COLUMNS: tuple[Column | CountColumn, ...] = (
+    CountColumn("solved", "solved"),
     CountColumn("collision-free", "collision_free"),
     CountColumn("converged", "converged"),
     Column("clearance to car m", _key("min_clearance_moving"), "{:.2f}"),
@@ -146,6 +150,11 @@ def full_report(rows: Sequence[Row], title: str, footer: Sequence[str] = (),
         "",
         method_table(rows, CHECK_COLUMNS, methods),
     ]
+    if any("commonroad.accepted" in r for r in rows):
+        parts += ["", "CommonRoad's solution checker (valid_solution) on each run's solution file:",
+                  method_table(rows, (CountColumn("accepted", "commonroad.accepted"),), methods)]
+        parts += [f"  {r['method']} seed {r['seed']}: rejected: {r['commonroad.failed']}" for r in rows
+                  if r.get("commonroad.failed")]
     if footer:
         parts += ["", *footer]
     failed = failures(rows)

@@ -81,7 +81,7 @@ def test_an_unwritable_out_is_found_before_any_work(capsys, tmp_path):
 
 def test_a_walled_off_goal_is_found_before_any_run(capsys, tmp_path):
     path = _scenario_file(tmp_path, "walled", _walled)
-    _bad(["--scenario", path, *BASE], capsys, tmp_path / "out", "no A* start")
+    _bad(["--scenario", path, *BASE], capsys, tmp_path / "out", "no initial path")
 
 
 @pytest.mark.parametrize("change, needle", [

@@ -29,8 +29,10 @@ def test_failed_run_flattens_to_a_full_row_of_nan():
     assert row["status"] == records.ERROR_STATUS and row["seed"] == 3 and row["method"] == "ipopt"
     assert row["message"] == "ValueError: no route"
     assert row["converged"] == 0.0 and row["finished"] == 1.0  # it raised: finished, not converged
+    assert row["solved"] == 0.0 and row["solver_status"] == ""
     for key in records.run_columns([row]):
-        if key not in ("scenario", "method", "seed", "status", "message", "converged", "finished"):
+        if key not in ("scenario", "method", "seed", "status", "message", "converged", "finished", "solved",
+                       "solver_status"):
             assert math.isnan(row[key]), key
     assert {f"metrics.{k}" for k in records.METRIC_KEYS} <= set(row)
     assert {f"timings.{k}" for k in records.TIMING_KEYS} <= set(row)
@@ -119,7 +121,7 @@ def _settings(**kw) -> Settings:
 
 def test_a_fixed_scenario_without_an_astar_start_is_bad_input_before_any_run():
     scenario = _walled_scenario()
-    with pytest.raises(ValueError, match="walled.*no A\\* start"):
+    with pytest.raises(ValueError, match="walled.*no initial path"):
         plan_sweep([Group("walled", lambda _seed: scenario, shared=True)], _settings())
 
 
@@ -130,7 +132,7 @@ def test_a_per_seed_map_that_cannot_start_is_recorded_as_failed_for_every_method
     failed = planned.failed["random"]
     assert sorted((r["method"], r["seed"]) for r in failed) == [("adam", 0), ("adam", 1), ("ipopt", 0),
                                                                  ("ipopt", 1)]
-    assert all(r["status"] == records.ERROR_STATUS and "A" in r["message"] for r in failed)
+    assert all(r["status"] == "no_path" and "no initial path" in r["message"] for r in failed)
     rows = [records.flat_row(r) for r in failed]
     assert all(math.isnan(r["metrics.length"]) for r in rows)
 
