@@ -57,29 +57,34 @@ _TWO_PI = 2.0 * math.pi
 class InitialPathConfig:
     """Settings of :func:`initial_trajectory` (the defaults are the measured ones; see the module doc).
 
-    step: arc length of one search primitive (m). curvature_factor: fraction of ``ego.max_curvature``
-    the path may use (< 1 leaves the optimiser room). steering_levels: curvatures per side as
-    fractions of the planning curvature (0 is always included). heading_bins: closed-set heading
-    cells per turn. cell: closed-set position cell (m). margin: clearance beyond the disc cover the
-    search keeps (m). clearance: the clearance it prefers (m; the NLP's field keeps a 0.3 m safety
-    margin): an arc with less costs up to ``clearance_cost`` times its length more, and shortcuts
-    keep it where the path had it. disc_overhang: how far the covering discs may reach past the
-    car's sides (m).
-    heuristic_weight: weight on the heuristic (> 1 trades optimality for speed).
-    steer_cost, change_cost: extra cost per metre at full steering and per metre-equivalent of a
-    steering change (m). reverse_cost: cost factor on reversed metres; switch_cost: cost of a change
-    of direction (m). shot_distance: Dubins shots to the goal are tried within this grid distance of
-    it (m). lattice_cell: cell of the heading-aware lattice heuristic (m; 0 = never use it).
-    plain_expansions: budget of a search on the position-only heuristic before the lattice is built
-    (and of a rerun for wide pose spacing). lattice_penalty: added to the grid distance of a state
-    the lattice does not reach (m). max_expansions: search budget. batch: states expanded together
-    once ``batch_after`` have been (those within ``batch_slack`` m of the best f; 1 = plain
-    best-first): one numpy pass tests all their arcs. retry_margin: added to
-    ``margin`` for the last rerun after failed verdicts (m). shortcut: straighten the path with
-    Dubins shortcuts.
+    - step: arc length of one search primitive (m), shortened so that one at full lock turns by at
+      most ``max_step_turn`` (rad; for cars with a small turning radius).
+    - curvature_factor: fraction of ``ego.max_curvature`` the path may use (< 1 leaves the
+      optimiser room). steering_levels: curvatures per side as fractions of that (0 is included).
+    - heading_bins, cell: the closed set's heading cells per turn and position cell (m; at most
+      0.6 step, so that a step leaves its cell).
+    - margin: clearance beyond the disc cover the search always keeps (m). clearance: the one it
+      prefers (m; the NLP's field keeps a 0.3 m safety margin): an arc with less costs up to
+      ``clearance_cost`` times its length more, shortcuts and goal shots keep it where they can.
+      disc_overhang: how far the covering discs may reach past the car's sides (m).
+    - heuristic_weight: weight on the heuristic (> 1 trades optimality for speed).
+    - steer_cost, change_cost: extra cost per metre at full steering and per metre-equivalent of a
+      steering change (m). reverse_cost: cost factor on reversed metres; switch_cost: cost of a
+      change of direction (m).
+    - shot_distance: Dubins shots to the goal are tried within this grid distance of it (m).
+    - lattice_cell: cell of the heading-aware lattice heuristic (m; 0 = never use it).
+      plain_expansions: budget of a search on the position-only heuristic before the lattice is
+      built (and of a rerun for wide pose spacing). lattice_penalty: added to the grid distance of
+      a state the lattice does not reach (m).
+    - max_expansions: search budget. batch: states expanded together once ``batch_after`` have
+      been (those within ``batch_slack`` m of the best f; 1 = plain best-first): one numpy pass
+      tests all their arcs.
+    - retry_margin: added to ``margin`` for the last rerun after failed verdicts (m).
+    - shortcut: straighten the path with Dubins shortcuts.
     """
 
     step: float = 2.0
+    max_step_turn: float = 0.4
     curvature_factor: float = 0.95
     steering_levels: tuple[float, ...] = (0.25, 0.5, 1.0)
     heading_bins: int = 72
@@ -105,8 +110,8 @@ class InitialPathConfig:
     shortcut: bool = True
 
     def __post_init__(self) -> None:
-        for key in ("step", "cell", "disc_overhang", "heuristic_weight", "reverse_cost", "shot_distance",
-                    "retry_margin", "clearance"):
+        for key in ("step", "max_step_turn", "cell", "disc_overhang", "heuristic_weight", "reverse_cost",
+                    "shot_distance", "retry_margin", "clearance"):
             _positive_number(key, getattr(self, key))
         for key in ("margin", "steer_cost", "change_cost", "switch_cost", "lattice_cell", "lattice_penalty",
                     "batch_slack", "clearance_cost"):
@@ -500,11 +505,18 @@ class _Prims:
     sy: np.ndarray
 
 
+def _step(cfg: InitialPathConfig, kappa_max: float) -> float:
+    """A primitive's arc length (m): ``cfg.step``, shorter for a car that turns so sharply that a
+    step at full lock would turn by more than ``cfg.max_step_turn`` rad."""
+    return min(cfg.step, cfg.max_step_turn / kappa_max)
+
+
 def _primitives(cfg: InitialPathConfig, kappa_max: float, offsets: np.ndarray, reverse: bool) -> _Prims:
     levels = sorted({0.0, *cfg.steering_levels, *(-v for v in cfg.steering_levels)})
     dirs = (1.0, -1.0) if reverse else (1.0,)
-    q = max(2, math.ceil(cfg.step / 0.5))
-    u = cfg.step * np.arange(1, q + 1) / q
+    step = _step(cfg, kappa_max)
+    q = max(2, math.ceil(step / 0.5))
+    u = step * np.arange(1, q + 1) / q
     rows = []
     for d in dirs:
         for lev in levels:
@@ -549,12 +561,22 @@ def _heuristic_fn(grid: _GridDistances, lattice: _Lattice | None, penalty: float
     lx0, ly0, linv = (lattice.x0, lattice.y0, 1.0 / lattice.c) if lattice is not None else (0.0, 0.0, 1.0)
     bin8 = _LAT_DIRS / _TWO_PI
 
+    def grid_h(x: float, y: float) -> float:
+        # bilinear between the four nodes around (x, y) where all are reachable: a coarse grid
+        # (large maps) would otherwise give plateaus of equal h that the search floods
+        fx, fy = (x - hx0) * inv_h, (y - hy0) * inv_h
+        i, j = int(math.floor(fx)), int(math.floor(fy))
+        if not (0 <= i < hnx - 1 and 0 <= j < hny - 1):
+            i, j = int(round(fx)), int(round(fy))
+            return float(dist[i, j]) if 0 <= i < hnx and 0 <= j < hny else math.inf
+        v00, v01, v10, v11 = dist[i, j], dist[i, j + 1], dist[i + 1, j], dist[i + 1, j + 1]
+        wx, wy = fx - i, fy - j
+        if v00 == math.inf or v01 == math.inf or v10 == math.inf or v11 == math.inf:
+            return float(dist[i + int(wx >= 0.5), j + int(wy >= 0.5)])
+        return float((1 - wx) * ((1 - wy) * v00 + wy * v01) + wx * ((1 - wy) * v10 + wy * v11))
+
     def h_at(x: float, y: float, th: float) -> float:
-        i = int(round((x - hx0) * inv_h))
-        j = int(round((y - hy0) * inv_h))
-        if not (0 <= i < hnx and 0 <= j < hny):
-            return math.inf
-        hg = float(dist[i, j])
+        hg = grid_h(x, y)
         if lat is None or hg == math.inf:
             return hg
         li = int(round((x - lx0) * linv))
@@ -600,9 +622,10 @@ def _search(scenario, ends, clear: _Clearance, grid: _GridDistances, lattice: _L
         raise _NoPath("disconnected")
     w = cfg.heuristic_weight
     bins = cfg.heading_bins
-    inv_cell = 1.0 / cfg.cell
+    # a step must leave its cell, or the closed set stops a straight drive
+    inv_cell = 1.0 / min(cfg.cell, 0.6 * _step(cfg, kappa))
     bx0, by0 = scenario.bounds[0], scenario.bounds[1]
-    ncx = int(math.ceil((scenario.bounds[2] - bx0) * inv_cell)) + 4
+    ncx = int(math.ceil((scenario.bounds[2] - bx0) * inv_cell)) + 4  # cells per row of the key
     bin_scale = bins / _TWO_PI
 
     def key(x: float, y: float, th: float) -> int:
@@ -610,7 +633,7 @@ def _search(scenario, ends, clear: _Clearance, grid: _GridDistances, lattice: _L
         j = int((y - by0) * inv_cell) + 2
         return (j * ncx + i) * bins + int(round((th % _TWO_PI) * bin_scale)) % bins
 
-    step = cfg.step
+    step = _step(cfg, kappa)
     level = prims.level.tolist()
     dirs = prims.d.tolist()
     cost_arr = step * (1.0 + cfg.steer_cost * np.abs(prims.level))
@@ -894,7 +917,7 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     n = int(n_poses)
     # the output's pose spacing the search allows for: a primitive's length first, whatever
     # n_poses is (so that the route does not depend on it), the real spacing in a rerun
-    chord = cfg.step
+    chord = _step(cfg, kappa)
     first = None
     loose = None  # the first path found, for strict=False
     attempt = 0

@@ -365,7 +365,7 @@ def _try_random_city(seed: int, name: str, hard: bool) -> Scenario | None:
         routes = (route,)
     else:
         try:
-            grid = astar_trajectory(static, n_poses=200)
+            grid = astar_trajectory(static)  # the 100 poses plan() and the tests use
         except ValueError:
             return None
         if not (250.0 <= grid.length <= 350.0 and 250.0 <= route.length <= 350.0):
@@ -414,7 +414,9 @@ def random_city(seed: int, hard: bool = False) -> Scenario:
     The car drives straight through an intersection in the middle part of the heading-aware path
     (random direction, 5-12 m/s), timed to be there when the ego driving that path at the desired
     speed is, so that path collides, while the same path at 0.6x, 0.75x or 1.3x the speed is
-    collision-free; in the default mode the same holds for the grid A* route. Draws that miss these
+    collision-free; in the default mode the same holds for the grid A* route (both with the default
+    100 poses, as ``plan()`` uses them: other pose counts time the route a little differently, so a
+    near hit can become a near miss). Draws that miss these
     properties are redrawn from seeds derived from ``seed``; the result depends only on ``seed``
     and ``hard`` (and on the code: the routes decide which draws pass and when the car comes, so a
     change to ``initial_trajectory`` can change the maps). Name: ``random_city_<seed>`` or
