@@ -238,12 +238,35 @@ def _pin(obj) -> None:
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
+#: the fast form splits more than this many columns into chunks of at most this many (see to_casadi)
+DEFAULT_CHUNK = 256
+
+
 def _fast_function(
-    ff: FrozenField | FrozenNetwork, k: int, name: str, smooth_relu: float | bool | None = None
+    ff: FrozenField | FrozenNetwork,
+    k: int,
+    name: str,
+    smooth_relu: float | bool | None = None,
+    chunk: int | None = DEFAULT_CHUNK,
 ):
-    cb = _FieldValue(name, CachedEvaluator(ff), k, smooth_relu=smooth_relu)
-    _pin(cb)
-    return cb
+    if chunk is not None and (int(chunk) != chunk or chunk < 1):
+        raise ValueError(f"chunk must be a positive number of columns or None, got {chunk!r}")
+    if chunk is None or k <= chunk:
+        cb = _FieldValue(name, CachedEvaluator(ff), k, smooth_relu=smooth_relu)
+        _pin(cb)
+        return cb
+    # CasADi's bookkeeping of the Jacobian-of-Jacobian grows with k^2 d (the (k dk) x dk layout):
+    # for the pair field at k = 1000 it took 26 of the Hessian's 47 ms; chunks of 250 took 9.5 ms
+    edges = list(range(0, k, chunk)) + [k]
+    cbs = [
+        _fast_function(ff, b - a, f"{name}_{i}", smooth_relu, None)
+        for i, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True))
+    ]
+    pmat = ca.MX.sym("P", ff.n_in, k)
+    out = ca.horzcat(*[cb(p) for cb, p in zip(cbs, ca.horzsplit(pmat, edges), strict=True)])
+    fun = ca.Function(name, [pmat], [out], ["P"], ["logits"])
+    fun._field_chunks = cbs  # refresh_casadi reaches the callbacks through this
+    return fun
 
 
 FORMS: dict[str, Callable[..., ca.Function]] = {
@@ -265,6 +288,7 @@ def to_casadi(
     form: str = "fast",
     smooth_relu: float | bool | None = None,
     n_var: int | None = None,
+    chunk: int | None = DEFAULT_CHUNK,
 ) -> ca.Function:
     """CasADi function ``P (d x k) -> logits (1 x k)`` from a snapshot of the model's weights.
 
@@ -279,6 +303,9 @@ def to_casadi(
             others are declared constant (structurally zero derivatives). For the pair field, 3: the
             sizes are then NLP parameters or constants, and the Jacobian and Hessian cost 2-3x
             less. Only for rows nothing differentiates with respect to. Default: all rows.
+        chunk: the fast form evaluates more than ``chunk`` columns as chunks of at most that many,
+            one callback each (the returned function is then an MX function of the chunks; CasADi's
+            own cost of the Hessian grows with k^2). None: one callback for all k columns.
     """
     if form not in FORMS:
         raise ValueError(f"unknown form {form!r}; choose one of {sorted(FORMS)}")
@@ -286,7 +313,7 @@ def to_casadi(
         raise ValueError(f"k must be a positive integer number of poses, got {k!r}")
     ff = freeze(model, smooth_relu, n_var)
     if form == "fast":
-        return _fast_function(ff, int(k), function_name(model), smooth_relu)
+        return _fast_function(ff, int(k), function_name(model), smooth_relu, chunk)
     return _plain_function(ff, int(k), function_name(model))
 
 
@@ -312,6 +339,11 @@ def refresh_casadi(fun: ca.Function, model: CollisionField | FieldNetwork) -> No
     between solves keeps its NLP and its IPOPT instance (building one costs about 0.2 s, a warm
     solve a few tens of ms). The architecture must be the one ``fun`` was exported from.
     """
+    chunks = getattr(fun, "_field_chunks", None)
+    if chunks is not None:
+        for cb in chunks:
+            refresh_casadi(cb, model)
+        return
     if not isinstance(fun, _FieldValue):
         raise ValueError("only a fast-form export (to_casadi(..., form='fast')) can be refreshed in place")
     ff = freeze(model, fun.smooth_relu, fun.ev.ff.n_var if isinstance(fun.ev.ff, FrozenNetwork) else None)

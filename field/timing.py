@@ -13,7 +13,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from field.export import to_casadi
+from field.export import DEFAULT_CHUNK, to_casadi
 
 
 def _cpu_ms(fn, arg) -> float:
@@ -29,12 +29,15 @@ def time_export(
     repeats: int = 20,
     seed: int = 0,
     smooth_relu: float | bool | None = None,
+    n_var: int | None = None,
+    chunk: int | None = DEFAULT_CHUNK,
 ) -> dict[str, float]:
     """Median CPU ms per call: ``value``, ``jacobian``, ``hessian``, ``hessian_after_jacobian``.
 
-    Inputs are drawn uniformly over ``model.input_box()`` (a FieldNetwork).
+    Inputs are drawn uniformly over ``model.input_box()`` (a FieldNetwork); ``smooth_relu`` and
+    ``n_var`` and ``chunk`` as in :func:`field.export.to_casadi`.
     """
-    fun = to_casadi(model, k, form, smooth_relu)
+    fun = to_casadi(model, k, form, smooth_relu, n_var, chunk)
     lo, hi = model.input_box()
     d = lo.size
     pmat = ca.MX.sym("P", d, k)

@@ -40,11 +40,14 @@ DEFAULT_OUT = Path(__file__).resolve().parents[1] / "field" / "data" / "pair_fie
 
 
 def export_timings(model: PairField, repeats: int) -> dict:
-    """Median CPU ms of the fast and plain exports for k = 200 and 1000 columns."""
+    """Median CPU ms of the fast and plain exports for k = 200 and 1000 columns, and of the fast one
+    differentiated with respect to dx, dy, dtheta only (``n_var=3``)."""
     out = {}
     for k in (200, 1000):
         for form in ("fast", "plain"):
             out[f"{form}_k{k}"] = time_export(model, k, form, repeats=repeats if form == "fast" else 3)
+        # sizes as constants (NLP parameters): derivatives with respect to dx, dy, dtheta only
+        out[f"fast_sizes_constant_k{k}"] = time_export(model, k, "fast", repeats=repeats, n_var=3)
     return out
 
 
