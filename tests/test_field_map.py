@@ -156,11 +156,12 @@ def _scenario_label(name):
 @pytest.mark.slow
 def test_city_map_field_is_accurate_near_roads():
     label, bounds = _scenario_label("crossing")
-    cfg = MapTrainConfig(steps=800, n_heldout=10000, n_heldout_boundary=5000)
+    cfg = MapTrainConfig(n_heldout=10000, n_heldout_boundary=5000)  # the default training
     model, report = train_map_field(label, bounds, cfg)
     acc = report["accuracy"]
     assert acc["overall"]["accuracy"] > 0.99
-    assert acc["boundary_set"]["accuracy"] > 0.95
-    assert (
-        acc["boundary_set_beyond_fine"]["accuracy"] > 0.97 and acc["boundary_set_beyond_fine"]["fnr"] < 0.05
-    )
+    assert acc["boundary_set"]["accuracy"] > 0.96 and acc["boundary_set"]["fnr"] < 0.04
+    beyond = acc["boundary_set_beyond_fine"]  # 0.1-1 m from the boundary
+    assert beyond["accuracy"] > 0.99 and beyond["fnr"] < 0.01
+    # the exported trained field says the same as torch
+    field.check_field_parity(model, n=200, k=100)
