@@ -153,3 +153,12 @@ def test_map_field_cache_round_trip_and_config_in_the_key(tmp_path):
         _label, syn.BOUNDS, "synthetic", dataclasses.replace(cfg, steps=31), cache_dir=tmp_path
     )
     assert not c.loaded and c.path != a.path
+
+
+def test_public_names_resolve_lazily():
+    import field
+
+    assert field.load_or_train is cache.load_or_train and field.cache_key is cache.cache_key
+    assert field.PairField is PairField and field.MapField is MapField
+    for name in field.__all__:
+        assert getattr(field, name) is not None
