@@ -428,13 +428,15 @@ def braking_plan(plan: Trajectory, s_from: float, v0: float, t0: float, decel: f
 
 @dataclass
 class LoopResult:
-    """A drive: the log at the sim rate, the replans (one dict each) and whether the goal was reached."""
+    """A drive: the log at the sim rate, the replans (one dict each), whether the goal was reached and
+    the driving time (s; to the goal, the crash or the end)."""
 
     log: DriveLog
     replans: list[dict[str, Any]]
     reached_goal: bool
     driving_time: float
     plans: list[tuple[float, Trajectory]]  # (time it was switched to, plan)
+    crashed: bool = False  # the drive ended at a collision with the true world
 
 
 def _replan_once(planner, car, t: float, truths: Sequence[CarTruth], current: Trajectory,
@@ -490,8 +492,13 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
     ``dnfomp_nlp.Planner`` whose last plan is ``first``) replan at ``settings.rate_hz`` from the car's
     state with the prediction of ``truths`` (:func:`predict_obstacle`); without one follow ``first``.
 
-    The drive ends at the goal (:func:`at_goal`) or ``extra_time`` s after ``first`` ends.
+    The drive ends at the goal (:func:`at_goal`), at a crash (the exact footprint against the true
+    world, checked on every state at each tick of the replanning clock) or ``extra_time`` s after
+    ``first`` ends.
     """
+    from dnfomp_nlp.geometry import collision_mask
+
+    truth = true_scenario(scenario, truths)
     dt = follower.dt
     every = max(1, int(round(1.0 / (settings.rate_hz * dt))))
     driver = PlanFollower(first, vehicle, follower, rear_offset(car))
@@ -500,14 +507,16 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
     log, replans = DriveLog(), []
     t_cap = float(first.t[-1]) + settings.extra_time
     next_replan, pending = 0, None  # step index of the next replan; (step, plan) waiting to switch
-    reached, k = False, 0
+    reached, crashed, k, checked = False, False, 0, 0
     while True:
         t = float(first.t[0]) + k * dt
         log.record(t, car)
         if at_goal(scenario, car.pose, settings):
             reached = True
-            break
-        if t >= t_cap - 1e-9:
+        if k % every == 0 or reached:
+            recent = [getattr(log, key)[checked:] for key in ("x", "y", "theta", "t")]
+            crashed, checked = bool(np.any(collision_mask(truth, np.stack(recent, axis=1)))), len(log.t)
+        if reached or crashed or t >= t_cap - 1e-9:
             break
         if pending is not None and k >= pending[0]:
             current, driver = pending[1], PlanFollower(pending[1], vehicle, follower, rear_offset(car))
@@ -533,7 +542,7 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
         delta, force = driver.command(t, car)
         car.step(delta, force, dt, first=k == 0)
         k += 1
-    return LoopResult(log, replans, reached, float(log.t[-1] - log.t[0]), plans)
+    return LoopResult(log, replans, reached and not crashed, float(log.t[-1] - log.t[0]), plans, crashed)
 
 
 # ============================================================================ records
@@ -556,6 +565,7 @@ def drive_record(truth: Scenario, result: LoopResult, settings: LoopSettings) ->
         "min_clearance_moving": float(report.min_clearance_moving),
         "min_clearance_static": float(report.min_clearance_static),
         "reached_goal": bool(result.reached_goal),
+        "crashed": bool(result.crashed),
         "driving_time": float(result.driving_time),
         "max_speed": float(np.max(result.log.v)),
         "max_abs_slip": float(np.max(np.abs(result.log.slip))),
@@ -604,7 +614,9 @@ def paper_replans(result) -> list[dict[str, Any]]:
 # ============================================================================ one case
 @dataclass(frozen=True)
 class RunSettings:
-    """Everything a case runs with (see the CLI)."""
+    """Everything a case runs with (see the CLI). car_steering_rate: plan for the simulated car's
+    steering-rate limit (the ego's ``max_steering_rate``, unless the scenario sets one): a plan that
+    swerves faster than the car can steer is not a plan for that car."""
 
     method: str = "ipopt"
     field_model: str = "scenario"
@@ -614,17 +626,34 @@ class RunSettings:
     planner_options: tuple[tuple[str, Any], ...] = ()
     paper_options: tuple[tuple[str, Any], ...] = ()
     loop: LoopSettings = LoopSettings()
+    car_steering_rate: bool = True
 
 
 def _new_car(s: RunSettings, announced: Scenario):
-    vt = announced.ego.vehicle_type or 2
+    """The simulated car for ``announced``'s ego: its wheelbase (centre at mid-wheelbase) and, for the
+    single-track model, its CommonRoad vehicle type (default 2, BMW 320i)."""
+    vt = announced.ego.vehicle_type if announced.ego.vehicle_type in (1, 2, 3) else 2
     wheelbase = announced.ego.wheelbase
     vehicle = VehicleParams(wheelbase=wheelbase, rear_axle_to_centre=0.5 * wheelbase)
-    return make_car(s.vehicle, vehicle, vt if vt in (1, 2, 3) else 2), vehicle
+    return make_car(s.vehicle, vehicle, vt), vehicle
+
+
+def planned_scenario(announced: Scenario, s: RunSettings) -> Scenario:
+    """The scenario the planners get: ``announced`` with the car's steering-rate limit (rad/s) as the
+    ego's when ``s.car_steering_rate`` and the scenario sets none."""
+    if not s.car_steering_rate or announced.ego.max_steering_rate is not None:
+        return announced
+    car, _ = _new_car(s, announced)
+    ego = dataclasses.replace(announced.ego, max_steering_rate=float(car.act.max_steer_rate))
+    return dataclasses.replace(announced, ego=ego)
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)
 
 
 def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: str | None = None,
-             log=print) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+             log=_say) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """One (scenario, seed, deviation): the first plan, the deviation, every variant.
 
     Returns (the case: deviation, true cars, first plan; the variants' records).
@@ -633,6 +662,7 @@ def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: s
     from dnfomp_nlp.planner import Planner
 
     label = label or announced.name
+    announced = planned_scenario(announced, s)
     options = {"field_model": s.field_model, **dict(s.planner_options)}
     planner = Planner(announced, method=s.method, seed=seed, n_poses=s.n_poses, **options)
     first = planner.plan()
@@ -643,6 +673,7 @@ def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: s
     truths = make_truth(announced, dev, t_end)
     truth = true_scenario(announced, truths)
     case = {"scenario": label, "seed": seed, "deviation": dataclasses.asdict(dev),
+            "ego_max_steering_rate": announced.ego.max_steering_rate,
             "first_plan": {"status": first.status, "total_s": float(first.timings["total"]),
                            "trajectory": first.trajectory.to_dict()},
             "true_obstacles": [c.obstacle.to_dict() for c in truths if c.deviates]}
@@ -906,6 +937,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=VEHICLE_MODELS, default="st",
                    help="the simulated car: CommonRoad single-track with tyre slip (st, default) or the "
                         "kinematic bicycle of compare.sim")
+    p.add_argument("--free-steering-rate", dest="car_steering_rate", action="store_false",
+                   help="plan without the simulated car's steering-rate limit (by default the planners "
+                        "get it as the ego's max_steering_rate unless the scenario sets one)")
     p.add_argument("--method", choices=sorted(NLP_SOLVERS), default="ipopt", help="the replanning NLP solver")
     p.add_argument("--field-model", choices=FIELD_MODELS, default=make_config("ipopt").field_model,
                    help="the planner's collision model (default: the planner's default)")
@@ -994,7 +1028,8 @@ def resolve(args: argparse.Namespace) -> Cli:
     settings = RunSettings(method=args.method, field_model=args.field_model, n_poses=n_poses,
                            vehicle=args.vehicle, variants=variants,
                            planner_options=tuple(planner_options.items()),
-                           paper_options=tuple(paper_options.items()), loop=loop)
+                           paper_options=tuple(paper_options.items()), loop=loop,
+                           car_steering_rate=args.car_steering_rate)
     out = args.out
     for label, _ in scenarios:
         records.check_writable(_folder(out, label, len(scenarios)))
@@ -1014,7 +1049,7 @@ def _settings_dict(s: RunSettings) -> dict[str, Any]:
     return records.jsonable(d)
 
 
-def run_scenario(label: str, scenario: Scenario, cli: Cli, log=print) -> dict[str, Any]:
+def run_scenario(label: str, scenario: Scenario, cli: Cli, log=_say) -> dict[str, Any]:
     """Every (seed, deviation) of one scenario; writes the journal, JSON, table and figure."""
     folder = _folder(cli.out, label, len(cli.scenarios))
     folder.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,232 @@
+"""compare.replan and compare.vehicle: the deviating car, the prediction, the stepwise car, the loop."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+from test_methods import small_crossing
+
+from compare.replan import (
+    Deviation,
+    Route,
+    make_truth,
+    predict_obstacle,
+    prediction_shift,
+    true_progress,
+)
+from compare.replan import main as replan_main
+from compare.sim import simulate
+from compare.vehicle import KinematicCar, drive_plan_stepwise, following_errors
+from dnfomp_nlp.geometry import check_trajectory
+from dnfomp_nlp.scenario import save_scenario
+from dnfomp_nlp.scenarios import timed_obstacle
+from dnfomp_nlp.trajectory import Trajectory
+
+
+def corner_car():
+    """A car driving east 50 m then north 50 m at 6 m/s, 2 m along at t = 0, at the corner at t = 8 s."""
+    return timed_obstacle(np.array([[0.0, 0.0], [50.0, 0.0], [50.0, 50.0]]), speed=6.0, s_ref=50.0, t_ref=8.0)
+
+
+# ---------------------------------------------------------------------------------------- the world
+def test_route_reproduces_the_announced_schedule_and_extrapolates_back():
+    car = corner_car()
+    route = Route.of(car)
+    t = np.linspace(0.0, 15.0, 61)
+    np.testing.assert_allclose(route.point(route.scheduled(t))[:, :2], car.pose_at(t)[:, :2], atol=1e-9)
+    np.testing.assert_allclose(route.scheduled_speed(t), 6.0)
+    assert route.scheduled_speed([20.0])[0] == 0.0  # the schedule holds the route's end
+    # before the schedule's first sample it drove on at its first speed (a late car was there)
+    assert route.scheduled([-1.0])[0] == pytest.approx(route.scheduled([0.0])[0] - 6.0)
+
+
+def test_a_late_car_is_its_schedule_one_second_later():
+    ann = corner_car()
+    scenario = small_crossing().with_moving_obstacles([ann])
+    (truth,) = make_truth(scenario, Deviation("late", 0, 5.0, delay=1.0), t_end=20.0)
+    t = np.linspace(1.0, 18.0, 35)
+    np.testing.assert_allclose(truth.obstacle.pose_at(t)[:, :2], ann.pose_at(t - 1.0)[:, :2], atol=1e-6)
+    # at t = 0 it is where its schedule had it 1 s before its first sample: 6 m further back
+    back = truth.obstacle.pose_at([0.0])[0] - ann.pose_at([0.0])[0]
+    heading = ann.pose_at([0.0])[0, 2]
+    np.testing.assert_allclose(back[:2], -6.0 * np.array([math.cos(heading), math.sin(heading)]), atol=1e-6)
+
+
+def test_a_braking_car_stops_holds_and_comes_back_to_its_speed():
+    route = Route.of(corner_car())
+    dev = Deviation("brake", 0, 10.0, brake_time=5.0, decel=6.0, low_speed=0.0, hold=2.0, resume_accel=2.0)
+    t, s, v = true_progress(route, dev, t_end=20.0)
+    before = t < 5.0
+    np.testing.assert_allclose(s[before], route.scheduled(t[before]))
+    assert v[np.searchsorted(t, 5.5)] == pytest.approx(3.0, abs=0.02)  # 6 m/s - 6 m/s^2 * 0.5 s
+    stopped = (t > 6.05) & (t < 7.95)
+    assert np.all(v[stopped] == 0.0)
+    assert np.ptp(s[stopped]) == 0.0
+    assert s[np.searchsorted(t, 6.0)] == pytest.approx(route.scheduled([5.0])[0] + 3.0, abs=0.05)
+    assert v[np.searchsorted(t, 9.5)] == pytest.approx(3.0, abs=0.05)  # 2 m/s^2 for 1.5 s after 8 s
+    assert v[np.searchsorted(t, 15.0)] == pytest.approx(6.0)
+
+
+def test_the_prediction_is_the_schedule_until_the_car_leaves_it():
+    ann = corner_car()
+    scenario = small_crossing().with_moving_obstacles([ann])
+    (on,) = make_truth(scenario, Deviation("none"), t_end=30.0)
+    assert predict_obstacle(on, 4.0, "route-cv", 20.0) is ann
+    (late,) = make_truth(scenario, Deviation("late", 0, 10.0, delay=1.0), t_end=30.0)
+    pred = predict_obstacle(late, 4.0, "route-cv", 20.0)
+    assert pred is not ann
+    # a late car at constant speed: constant speed along its route from where it is seen is exact,
+    # around the corner too
+    t = np.linspace(4.0, 16.0, 49)
+    np.testing.assert_allclose(pred.pose_at(t)[:, :2], late.obstacle.pose_at(t)[:, :2], atol=1e-6)
+    # the past is the observed track
+    np.testing.assert_allclose(pred.pose_at([2.0])[0, :2], late.obstacle.pose_at([2.0])[0, :2], atol=1e-6)
+    assert predict_obstacle(late, 4.0, "announced", 20.0) is ann
+
+
+def test_prediction_shift_counts_only_where_the_new_prediction_comes_near_the_plan():
+    ann = corner_car()
+    moved = type(ann)(ann.length, ann.width, ann.t, ann.x, ann.y + 1.0, ann.theta)
+    near = Trajectory.from_poses(np.stack([ann.x, ann.y, ann.theta, ann.t], axis=1))
+    assert prediction_shift([ann], [ann], near, 0.0, 20.0, 15.0) == 0.0
+    assert prediction_shift([ann], [moved], near, 0.0, 20.0, 15.0) == pytest.approx(1.0)
+    far = Trajectory.from_poses(np.stack([ann.x, ann.y + 100.0, ann.theta, ann.t], axis=1))
+    assert prediction_shift([ann], [moved], far, 0.0, 20.0, 15.0) == 0.0
+    assert prediction_shift([ann], [], near, 0.0, 20.0, 15.0) == math.inf
+
+
+# ---------------------------------------------------------------------------------------- the car
+def _turn_plan() -> Trajectory:
+    """60 m straight, a quarter circle of 20 m radius, 40 m straight, at 8 m/s (centre poses)."""
+    s = np.arange(0.0, 60.0 + 31.4 + 40.0, 0.5)
+    r, arc = 20.0, 0.5 * math.pi * 20.0
+    x, y, th = np.empty_like(s), np.empty_like(s), np.empty_like(s)
+    a = s <= 60.0
+    x[a], y[a], th[a] = s[a], 0.0, 0.0
+    b = (s > 60.0) & (s <= 60.0 + arc)
+    phi = (s[b] - 60.0) / r
+    x[b], y[b], th[b] = 60.0 + r * np.sin(phi), r * (1.0 - np.cos(phi)), phi
+    c = s > 60.0 + arc
+    x[c], y[c], th[c] = 60.0 + r, r + (s[c] - 60.0 - arc), 0.5 * math.pi
+    return Trajectory(x, y, th, s / 8.0)
+
+
+def test_the_stepwise_bicycle_drives_exactly_as_compare_sim():
+    plan = _turn_plan()
+    ref = simulate(plan)
+    log = drive_plan_stepwise(plan, KinematicCar())
+    n = min(len(log.t), ref.t.size)
+    np.testing.assert_allclose(np.array(log.x[:n]), ref.x[:n], atol=1e-9)
+    np.testing.assert_allclose(np.array(log.y[:n]), ref.y[:n], atol=1e-9)
+
+
+def test_the_single_track_car_slips_in_the_turn_and_follows_the_plan():
+    pytest.importorskip("vehiclemodels")
+    from compare.vehicle import SingleTrackCar
+
+    plan = _turn_plan()
+    st = drive_plan_stepwise(plan, SingleTrackCar())
+    kin = drive_plan_stepwise(plan, KinematicCar())
+    err_st, err_kin = following_errors(st, plan), following_errors(kin, plan)
+    # the tyres slip in the 20 m turn at 8 m/s (3.2 m/s^2): slip and a larger following error than
+    # the bicycle's, but the car stays on its plan
+    assert np.max(np.abs(st.slip)) > 0.005
+    assert np.max(err_st) > np.max(err_kin)
+    assert np.max(err_st) < 1.5
+    assert abs(st.x[-1] - plan.x[-1]) < 1.0 and abs(st.y[-1] - plan.y[-1]) < 1.0
+
+
+def test_the_single_track_car_stops_without_rolling_back():
+    pytest.importorskip("vehiclemodels")
+    from compare.vehicle import SingleTrackCar
+
+    car = SingleTrackCar()
+    car.reset(0.0, 0.0, 0.0, 2.0)
+    for k in range(300):
+        car.step(0.0, -8.0, 0.01, first=k == 0)
+    assert car.v == 0.0 and 0.0 < car.pose[0] < 1.0
+
+
+# ---------------------------------------------------------------------------------------- the loop
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """The CLI on the small crossing (a scenario file): the car 1 s late, every variant (the paper's
+    method with short runs), the kinematic car so that the test needs no extra."""
+    folder = tmp_path_factory.mktemp("replan")
+    path = save_scenario(small_crossing(), folder / "small_crossing.json")
+    out = folder / "out"
+    code = replan_main(["--scenario", str(path), "--seeds", "1", "--deviation", "late",
+                        "--vehicle", "kinematic", "--n-poses", "30", "--set", "replan.solver.iterations=120",
+                        "--set", "replan.replan.iterations=30", "--out", str(out)])
+    return code, out
+
+
+@pytest.mark.slow
+def test_closed_loop_records_and_exact_verdicts(small_run):
+    code, out = small_run
+    assert code == 0
+    doc = json.loads((out / "replan.json").read_text())
+    assert [(r["variant"], r["deviation"], r["seed"]) for r in doc["records"]] == [
+        ("closed_loop", "late", 0), ("open_loop", "late", 0), ("paper_replan", "late", 0)]
+    (case,) = doc["cases"]
+    assert case["deviation"]["kind"] == "late" and case["deviation"]["delay"] == 1.0
+    scenario = small_crossing()
+    obstacles = list(scenario.moving_obstacles)
+    from dnfomp_nlp.scenario import MovingObstacle
+
+    obstacles[case["deviation"]["obstacle"]] = MovingObstacle.from_dict(case["true_obstacles"][0])
+    truth = scenario.with_moving_obstacles(obstacles)
+    for r in doc["records"]:
+        for key in ("collision_free", "first_collision", "min_clearance_moving", "reached_goal",
+                    "driving_time", "n_replans", "n_solved", "replan_wall_median", "replan_wall_p95",
+                    "driven"):
+            assert key in r, key
+        # the verdict is the exact geometry's, on the driven poses against the car's TRUE trajectory
+        report = check_trajectory(truth, Trajectory.from_dict(r["driven"]))
+        assert r["collision_free"] == report.collision_free
+        assert r["min_clearance_moving"] == pytest.approx(report.min_clearance_moving)
+    closed = doc["records"][0]
+    # 10 Hz from t = 0 until the last plan ends within final_s of its goal
+    assert closed["n_replans"] >= 10 * (closed["driving_time"] - 2.0)
+    assert closed["n_replans"] <= 10 * closed["driving_time"] + 1
+    times = [x["t"] for x in closed["replans"]]
+    assert times[0] == 0.0 and np.allclose(np.diff(times), 0.1)
+    assert all(x["wall_s"] > 0 for x in closed["replans"] if x["status"] != "error")
+    assert closed["prediction_updates"] >= 1  # the car is seen late at once
+    assert doc["records"][1]["n_replans"] == 0
+    assert doc["records"][2]["n_replans"] >= 2  # the paper's replans every 2 s
+
+
+@pytest.mark.slow
+def test_closed_loop_writes_the_table_the_figure_and_the_journal(small_run):
+    _, out = small_run
+    text = (out / "replan.md").read_text()
+    for variant in ("closed_loop", "open_loop", "paper_replan"):
+        assert f"| small_crossing | late | {variant} |" in text
+    image = mpimg.imread(out / "replan.png")
+    assert image.shape[0] > 400 and image.shape[1] > 1000
+    lines = (out / "runs.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[0])["variant"] == "closed_loop"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--scenario", "nowhere"], "--scenario nowhere"),
+    (["--scenario", "crossing", "--deviation", "swerve"], "--deviation"),
+    (["--scenario", "crossing", "--seeds", "0,0"], "--seeds"),
+    (["--scenario", "crossing", "--variants", "closed_loop,closed_loop"], "--variants"),
+    (["--scenario", "crossing", "--rate", "0"], "rate_hz"),
+    (["--scenario", "crossing", "--n-poses", "2"], "--n-poses"),
+    (["--scenario", "crossing", "--set", "ipopt.no_such_option=1"], "no_such_option"),
+    (["--scenario", "crossing", "--set", "adam.iterations=1"], "not among"),
+    (["--scenario", "crossing", "--out", "/proc/not-writable"], "not writable"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        replan_main(args)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and message in err
