@@ -197,7 +197,9 @@ class FactoredField(CollisionModel):
         if config.nlp.collision != "penalty":
             raise ValueError("the factored collision model supports nlp.collision='penalty' only")
         map_fn = to_casadi(self.map_field, k)
-        pair_fn = to_casadi(self.pair_field, k * self.n_slots) if self.n_slots else None
+        pair_fn = (
+            to_casadi(self.pair_field, k * self.n_slots, n_var=3) if self.n_slots else None
+        )  # sizes: parameters
         fn = factored.field_function(map_fn, pair_fn, k, self.n_slots, self.grid, self.ego_size, self.fc)
         return build_nlp(problem, config.weights, fn, config.nlp, field_params=self.params())
 

@@ -84,6 +84,8 @@ def test_ipopt_and_sqp_agree_at_plan_level(nlp_plans):
 
 #: a small, quick map field for tests (the default trains for whole city maps)
 TEST_MAP = {
+    "factored.map.pool_per_m2": 0,
+    "factored.map.uniform_per_m2": 0,
     "factored.map.steps": 300,
     "factored.map.n_boundary_set": 60_000,
     "factored.map.n_uniform_set": 40_000,
