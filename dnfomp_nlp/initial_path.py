@@ -854,7 +854,7 @@ def _sub_segments(segs, s0: float, s1: float) -> list:
 
 
 # ----------------------------------------------------------------------------- public entry point
-def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, strict: bool = True,
+def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, strict: bool = False,
                        config: InitialPathConfig | None = None) -> Trajectory:
     """A statically collision-free start trajectory that respects the start and goal headings.
 
@@ -870,9 +870,10 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     segment is driven at exactly the desired speed (as ``astar_trajectory``; for a time profile
     from a recorded start speed see :func:`time_profile`). Raises ValueError when the start or goal
     collides, when the free space does not connect them, when no forward (or, with ``reverse``,
-    any) path within the curvature limit is found, or (``strict``, the default) when ``n_poses``
-    is too small for the straight chords between the poses to stay clear where the path turns
-    near the map; ``strict=False`` returns that path anyway (its poses are clear).
+    any) path within the curvature limit is found. When ``n_poses`` is too small for the straight
+    chords between the poses to stay clear where the path turns near the map (the searches with
+    the real spacing failed too), that path is returned anyway (its poses are clear; the
+    verification flags the chords), or with ``strict=True`` a ValueError says so.
     """
     if isinstance(n_poses, bool) or not isinstance(n_poses, (int, np.integer)) or n_poses < 2:
         raise ValueError(f"n_poses must be an integer >= 2, got {n_poses!r}")
@@ -959,7 +960,7 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     where = f" (first at x = {first[0]:.1f}, y = {first[1]:.1f})" if first is not None else ""
     raise ValueError(
         f"no initial path with {n_poses} poses in scenario {scenario.name!r}: the path found is clear, but "
-        f"the straight chords between its poses collide{where}; use more poses (or strict=False)"
+        f"the straight chords between its poses collide{where}; use more poses"
     )
 
 

@@ -177,8 +177,8 @@ def test_too_few_poses_for_the_corners():
                   StartGoalPose(90, 80, 0.0), ())
     assert_contract(sc, initial_trajectory(sc), 100)
     with pytest.raises(ValueError, match="use more poses"):
-        initial_trajectory(sc, n_poses=6)
-    loose = initial_trajectory(sc, n_poses=6, strict=False)
+        initial_trajectory(sc, n_poses=6, strict=True)
+    loose = initial_trajectory(sc, n_poses=6)
     assert loose.n == 6 and not check_trajectory(sc, loose, include_moving=False).collision_free
 
 
