@@ -24,7 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from dnfomp_nlp.planners_nlp import NLP_SOLVERS, LoopState, Timings, run_rounds, verify_on_clock, with_margin
+from dnfomp_nlp.planners_nlp import (
+    NLP_SOLVERS,
+    LoopState,
+    Timings,
+    run_rounds,
+    times_ok,
+    verify_on_clock,
+    with_margin,
+)
 from dnfomp_nlp.planning import PlanResult, _check_args, make_config, plan, verified_result
 from dnfomp_nlp.registry import MethodOutput
 from dnfomp_nlp.scenario import MovingObstacle, Scenario, problem_from_scenario
@@ -161,7 +169,7 @@ class Planner:
         )
         res = best.result
         new.poses, new.warm = res.poses, res.warm
-        poses = np.array(res.poses)
+        poses = np.array(res.poses if times_ok(res.poses) else guess.poses)  # no trajectory: the guess
         poses[:, 3] += t_new
         out = MethodOutput(
             trajectory=Trajectory.from_poses(poses),

@@ -247,6 +247,19 @@ def verify_on_clock(scenario, poses: np.ndarray, t0: float) -> CollisionReport:
     return check_trajectory(scenario, shifted)
 
 
+def times_ok(poses: np.ndarray) -> bool:
+    """Do the poses' times increase strictly? (A failed solve's best iterate may break the dt rows.)"""
+    return bool(np.all(np.diff(np.asarray(poses)[:, 3]) > 0))
+
+
+def disorder(poses: np.ndarray) -> CollisionReport:
+    """The report of poses whose times do not increase: not a trajectory, so not collision-free."""
+    i = int(np.argmax(np.diff(np.asarray(poses)[:, 3]) <= 0))
+    x, y, th, t = (float(v) for v in poses[i + 1])
+    first = {"index": i + 1, "segment": i, "t": t, "x": x, "y": y, "theta": th, "what": "time_order"}
+    return CollisionReport(False, first, float("nan"), float("nan"), 0)
+
+
 def solve_round(
     state: LoopState, z0: np.ndarray, index: int, timings: Timings, t_start: float
 ) -> RoundOutcome:
@@ -269,7 +282,11 @@ def solve_round(
     started = t0 - t_start
     timings.solve += time.perf_counter() - t0
     t0 = time.perf_counter()
-    report = verify_on_clock(state.guarded, res.poses, state.problem.t0)
+    report = (
+        verify_on_clock(state.guarded, res.poses, state.problem.t0)
+        if times_ok(res.poses)
+        else disorder(res.poses)
+    )
     accuracy = state.model.accuracy(res.poses)
     timings.check += time.perf_counter() - t0
     state.poses, state.warm = res.poses, res.warm
@@ -288,8 +305,13 @@ def solve_round(
 
 
 def _better(a: RoundOutcome | None, b: RoundOutcome) -> bool:
-    """Is round b a better answer than a? Valid (converged and collision-free) first, then cost."""
-    return a is None or (b.valid, -b.record.cost) > (a.valid, -a.record.cost)
+    """Is round b a better answer than a? Valid (converged and collision-free) first, then a trajectory
+    at all (increasing times), then cost."""
+
+    def rank(o: RoundOutcome) -> tuple:
+        return o.valid, times_ok(o.result.poses), -o.record.cost
+
+    return a is None or rank(b) > rank(a)
 
 
 def run_rounds(
@@ -335,6 +357,8 @@ def run_nlp_outer_loop(
     best, outcomes = run_rounds(state, pack(initial.poses), timings, loop.n_rounds, t_start, budget)
     res = best.result
     state.poses, state.warm = res.poses, res.warm
+    # no round gave increasing times: the plan handed back is the initial path, with the solver's status
+    plan_poses = res.poses if times_ok(res.poses) else initial.poses
     trace = [
         dict(row, wall_s=out.started_s + row.get("wall_s", float("nan")), round=float(out.record.round - 1))
         for out in outcomes
@@ -352,7 +376,7 @@ def run_nlp_outer_loop(
     if model.one_off_seconds:
         out_timings["map_field_one_off"] = model.one_off_seconds
     return MethodOutput(
-        trajectory=Trajectory.from_poses(res.poses),
+        trajectory=Trajectory.from_poses(plan_poses),
         status=res.status,
         iterations=sum(o.record.iterations for o in outcomes),
         objective=res.objective,
@@ -441,15 +465,16 @@ def resolve_warm(
     res = best.result
     new.poses, new.warm = res.poses, res.warm
     t0 = time.perf_counter()
-    report = best.report if guarded is scenario else verify_on_clock(scenario, res.poses, new.problem.t0)
+    poses = res.poses if times_ok(res.poses) else state.poses  # no trajectory at all: keep the last one
+    report = best.report if guarded is scenario else verify_on_clock(scenario, poses, new.problem.t0)
     out = timings.as_dict()
     out["verification"] = time.perf_counter() - t0
     out["total"] = time.perf_counter() - t_start
     return WarmResolve(
-        trajectory=Trajectory.from_poses(res.poses),
+        trajectory=Trajectory.from_poses(poses),
         status=res.status,
         iterations=sum(o.record.iterations for o in outcomes),
-        collision_free=bool(report.collision_free),
+        collision_free=bool(report.collision_free and times_ok(res.poses)),
         timings=out,
         result=res,
         state=new,

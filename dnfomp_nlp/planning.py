@@ -206,7 +206,7 @@ def retimed(path: Trajectory, scenario: Scenario) -> Trajectory:
         lo, hi = 1e-3, v_max
         for _ in range(60):  # the arrival time falls as the cruise speed rises: bisection
             mid = 0.5 * (lo + hi)
-            lo, hi = (lo, mid) if times(mid)[-1] > target else (mid, hi)
+            lo, hi = (mid, hi) if times(mid)[-1] > target else (lo, mid)  # too late at mid: faster
         t = times(hi)
     return Trajectory(path.x, path.y, path.theta, t)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -103,3 +104,22 @@ def test_options_take_dotted_paths_and_unique_names():
     with pytest.raises(ValueError, match="ambiguous.*train.betas.*solver.betas"):
         plan_module.make_config("adam", {"betas": [0.9, 0.9]})
     assert plan_module.make_config("adam", {"solver.betas": [0.8, 0.9]}).solver.betas == (0.8, 0.9)
+
+
+def test_the_initial_path_is_timed_for_the_start_speed_and_the_goal_window():
+    import dataclasses
+
+    from test_methods import small_crossing
+
+    from dnfomp_nlp.planning import initial_path
+    from dnfomp_nlp.scenario import GoalRegion, StartGoalPose
+
+    base = small_crossing()
+    free = initial_path(base, 30)
+    early = free.t[-1]  # about 8 s at 40 km/h
+    sc = dataclasses.replace(base, start=StartGoalPose(10.0, 3.5, 0.0, v=0.0),
+                             goal_region=GoalRegion(time=(early + 10.0, early + 14.0)))
+    timed = initial_path(sc, 30)
+    assert timed.speeds[0] < 3.0  # it starts from rest (2 m/s^2)
+    assert early + 10.0 <= timed.t[-1] <= early + 14.0  # slowed down to arrive inside the window
+    np.testing.assert_array_equal(timed.poses[:, :3], free.poses[:, :3])  # the same path, other times
