@@ -50,7 +50,7 @@ from dnfomp_nlp.registry import METHODS
 
 PROG = "python -m compare.run"
 DEFAULT_METHODS = ("ipopt", "sqp_osqp", "adam", "nfomp")
-SPECIAL_SCENARIOS = ("random", "all")
+SPECIAL_SCENARIOS = ("random", "all", "traffic")
 SCENARIO_SUFFIXES = (".json", ".xml")
 DEFAULT_SEEDS = 5
 DEFAULT_N_POSES = 100
@@ -116,9 +116,9 @@ def parse_methods(text: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     from dnfomp_nlp.planning import MAX_POSES
-    from dnfomp_nlp.scenarios import SCENARIOS
+    from dnfomp_nlp.scenario import builtin_scenarios
 
-    scenario_names = [*SCENARIOS, *SPECIAL_SCENARIOS]
+    scenario_names = [*builtin_scenarios(), *SPECIAL_SCENARIOS]
     available = [m for m in DEFAULT_METHODS if m in METHODS]
     p = _Parser(
         prog=PROG,
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--scenario", required=True,
                    help=f"{', '.join(scenario_names)} ('random' = random_city(seed) per seed, 'all' = "
-                        "every built-in), a scenario .json / CommonRoad .xml path, or a folder (every "
+                        "the three city maps, 'traffic' = every traffic case), a scenario .json / CommonRoad .xml path, or a folder (every "
                         ".json and .xml in it)")
     p.add_argument("--methods", type=str, default=",".join(available),
                    help=f"comma list of methods (registered: {', '.join(sorted(METHODS))}; default "
@@ -235,15 +235,19 @@ def resolve_settings(args: argparse.Namespace) -> Settings:
 
 def groups_for(arg: str) -> list[Group]:
     """The output groups of ``--scenario``; ValueError / OSError for a bad name, file or folder."""
-    from dnfomp_nlp.scenario import load_scenario
+    from dnfomp_nlp.scenario import builtin_scenarios, load_scenario
     from dnfomp_nlp.scenarios import SCENARIOS, random_city
+    from dnfomp_nlp.traffic import TRAFFIC_CASES
 
     if arg == "all":
         return [_fixed(name, SCENARIOS[name]()) for name in SCENARIOS]
+    if arg == "traffic":
+        return [_fixed(name, TRAFFIC_CASES[name]()) for name in TRAFFIC_CASES]
     if arg == "random":
         return [Group("random", random_city, shared=False)]
+    builtin = builtin_scenarios()
     path = Path(arg)
-    if arg not in SCENARIOS and path.is_dir():
+    if arg not in builtin and path.is_dir():
         files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in SCENARIO_SUFFIXES)
         if not files:
             raise ValueError(f"--scenario {arg}: the folder holds no .json or .xml scenario")
@@ -253,7 +257,7 @@ def groups_for(arg: str) -> list[Group]:
             seen.add(label)
             groups.append(_fixed(label, _load(load_scenario, file)))
         return groups
-    label = arg if arg in SCENARIOS else path.stem
+    label = arg if arg in builtin else path.stem
     return [_fixed(label, _load(load_scenario, arg))]
 
 

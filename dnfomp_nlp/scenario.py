@@ -523,14 +523,22 @@ def _as_list(name: str, value) -> list:
     return list(value)
 
 
-def load_scenario(name_or_path) -> Scenario:
-    """A built-in scenario by name (see ``dnfomp_nlp.scenarios.SCENARIOS``), a ``.json`` file, or a
-    CommonRoad ``.xml`` file (through ``dnfomp_nlp.commonroad.load_commonroad``)."""
-    from dnfomp_nlp.scenarios import SCENARIOS  # scenarios builds Scenario objects; import late
+def builtin_scenarios() -> dict:
+    """Every built-in scenario by name: the paper's city maps (``scenarios.SCENARIOS``), then the traffic
+    cases (``traffic.TRAFFIC_CASES``); values are functions returning the Scenario."""
+    from dnfomp_nlp.scenarios import SCENARIOS  # these build Scenario objects: import late
+    from dnfomp_nlp.traffic import TRAFFIC_CASES
 
+    return {**SCENARIOS, **TRAFFIC_CASES}
+
+
+def load_scenario(name_or_path) -> Scenario:
+    """A built-in scenario by name (see :func:`builtin_scenarios`), a ``.json`` file, or a
+    CommonRoad ``.xml`` file (through ``dnfomp_nlp.commonroad.load_commonroad``)."""
+    builtin = builtin_scenarios()
     key = str(name_or_path)
-    if key in SCENARIOS:
-        return SCENARIOS[key]()
+    if key in builtin:
+        return builtin[key]()
     path = Path(key)
     suffix = path.suffix.lower()
     if suffix == ".json":
@@ -548,7 +556,7 @@ def load_scenario(name_or_path) -> Scenario:
 
         return load_commonroad(path)
     raise ValueError(
-        f"unknown scenario {key!r}: use a built-in name ({', '.join(sorted(SCENARIOS))}), "
+        f"unknown scenario {key!r}: use a built-in name ({', '.join(builtin)}), "
         "a .json file or a CommonRoad .xml file"
     )
 
