@@ -127,7 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--scenario", required=True,
                    help=f"{', '.join(scenario_names)} ('random' = random_city(seed) per seed, 'all' = "
-                        "the three city maps, 'traffic' = every traffic case), a scenario .json / CommonRoad .xml path, or a folder (every "
+                        "the three city maps, 'traffic' = every traffic case), a scenario .json / "
+                        "CommonRoad .xml path, or a folder (every "
                         ".json and .xml in it)")
     p.add_argument("--methods", type=str, default=",".join(available),
                    help=f"comma list of methods (registered: {', '.join(sorted(METHODS))}; default "
