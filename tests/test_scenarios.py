@@ -29,6 +29,7 @@ def _lane_ok(sc: Scenario, pose) -> bool:
     return math.isclose(offset, LANE_OFFSET, abs_tol=1e-9)
 
 
+@pytest.mark.slow  # several random_city draws and searches: ~3 s per seed on a free core
 @pytest.mark.parametrize("seed", [0, 7])
 def test_default_headings_follow_the_lane_and_the_route(seed):
     sc = random_city(seed)
@@ -47,6 +48,7 @@ def test_default_headings_follow_the_lane_and_the_route(seed):
     assert random_city(seed).to_dict() == sc.to_dict()  # the seed alone decides
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 3])
 def test_hard_goal_is_behind_the_start(seed):
     sc = random_city(seed, hard=True)
