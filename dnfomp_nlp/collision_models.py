@@ -66,7 +66,7 @@ def _timed(model: CollisionModel, fn, *args):
 
 def refine_target(poses: np.ndarray, report: CollisionReport, window_s: float) -> np.ndarray:
     """Where to refine: the whole solution, or its densified stretch around the first collision."""
-    if report.first_collision is None or window_s <= 0:
+    if report.first_collision is None or window_s <= 0 or report.first_collision["what"] == "time_order":
         return poses
     dense = Trajectory.from_poses(poses).densified(max_ds=0.5, max_dt=0.05).poses
     near = dense[np.abs(dense[:, 3] - report.first_collision["t"]) <= window_s]
@@ -165,7 +165,7 @@ class FactoredField(CollisionModel):
             self.seconds += elapsed
         else:
             self.one_off_seconds += elapsed
-        self.pair_field = load_pair_field()
+        self.pair_field = load_pair_field(self.fc.pair_path)
         self.ego_size = (guarded.ego.length, guarded.ego.width)
         self.grid = factored.obstacle_grid(scenario, self.fc)
         self._set_world(scenario, initial)
@@ -201,7 +201,10 @@ class FactoredField(CollisionModel):
             to_casadi(self.pair_field, k * self.n_slots, n_var=3) if self.n_slots else None
         )  # sizes: parameters
         fn = factored.field_function(map_fn, pair_fn, k, self.n_slots, self.grid, self.ego_size, self.fc)
-        return build_nlp(problem, config.weights, fn, config.nlp, field_params=self.params())
+        weights = config.weights
+        if self.fc.softplus_beta is not None:
+            weights = dataclasses.replace(weights, softplus_beta=self.fc.softplus_beta)
+        return build_nlp(problem, weights, fn, config.nlp, field_params=self.params())
 
     def before_round(self, nlp: Nlp, first: bool) -> Nlp:
         return nlp.with_field_params(self.params())

@@ -179,7 +179,36 @@ def initial_path(scenario: Scenario, n_poses: int) -> Trajectory:
         path = initial_trajectory(scenario, n_poses=n_poses)
     except ValueError as err:
         raise NoPathError(str(err)) from None
-    return retimed(path, scenario)
+    return retimed(into_goal_box(path, scenario), scenario)
+
+
+def into_goal_box(path: Trajectory, scenario: Scenario) -> Trajectory:
+    """``path`` ended where it first enters the goal region far enough to arrive in time.
+
+    The path leads to the goal pose (the region's centre); with a goal box and a time window the end
+    may come earlier: the first pose inside the box (0.25 m inside its edges, heading within the
+    tolerance) that the car reaches by the window's end driving at the desired speed, else the
+    first pose inside, else the whole path. Resampled to the same number of poses.
+    """
+    region, g = scenario.goal_region, scenario.goal
+    if region.is_point or region.time is None:
+        return path
+    c, s = math.cos(g.theta), math.sin(g.theta)
+    dx, dy = path.x - g.x, path.y - g.y
+    inside = ((np.abs(c * dx + s * dy) <= max(region.half_length - 0.25, 0.0))
+              & (np.abs(-s * dx + c * dy) <= max(region.half_width - 0.25, 0.0))
+              & (np.abs(wrap_angle(path.theta - g.theta)) <= region.heading_tolerance))
+    inside[0] = False
+    if not inside.any():
+        return path
+    v0 = scenario.start.v
+    arrival = time_profile(path.arclength, None if v0 is None else min(v0, scenario.ego.desired_speed),
+                           scenario.ego.desired_speed, INITIAL_ACCEL)
+    in_time = inside & (arrival <= region.time[1])
+    end = int(np.flatnonzero(in_time)[-1] if in_time.any() else np.flatnonzero(inside)[0])
+    if end == path.n - 1:
+        return path
+    return Trajectory.from_poses(path.poses[: end + 1]).respaced_arclength(path.n)
 
 
 #: acceleration (m/s^2) of the initial guess's speed profile from a recorded start speed (a nominal,

@@ -126,8 +126,10 @@ def test_goal_speed_window_and_desired_speed(tmp_path):
     assert load_commonroad(write_road(tmp_path, v0=0.0)).ego.desired_speed == pytest.approx(
         DEFAULT_DESIRED_SPEED
     )
+    # a recorded speed above the goal's interval stays the limit (a lower one would make the start
+    # infeasible); the interval binds the arrival
     sc = load_commonroad(write_road(tmp_path, goal=goal_state(velocity=(0.0, 8.0)), v0=10.0))
-    assert sc.ego.desired_speed == pytest.approx(8.0)
+    assert sc.ego.desired_speed == pytest.approx(10.0) and sc.goal_region.speed == pytest.approx((0.0, 8.0))
 
 
 def test_time_only_goal_drives_along_the_lanelet_route(tmp_path):

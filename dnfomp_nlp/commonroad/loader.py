@@ -469,12 +469,18 @@ def _goal(problem, network, start: dict, ego: EgoSpec, k0: int, dt: float, road,
 
 # --------------------------------------------------------------------------- desired speed
 def desired_speed(v0: float | None, speed_window: tuple[float, float] | None) -> float:
-    """Cruise speed (m/s): the recorded start speed ``v0`` (``DEFAULT_DESIRED_SPEED`` when it is
-    below ``MIN_DESIRED_SPEED`` or unknown), clipped into the goal's velocity interval (but at least
-    ``MIN_DESIRED_SPEED``)."""
-    v = float(v0) if v0 is not None and float(v0) >= MIN_DESIRED_SPEED else DEFAULT_DESIRED_SPEED
+    """Cruise speed v_e (m/s), which the NLP tracks and keeps as its speed limit.
+
+    The recorded start speed ``v0`` (below ``MIN_DESIRED_SPEED`` or unknown: ``DEFAULT_DESIRED_SPEED``
+    clipped into the goal's speed interval), raised to the goal's lowest arrival speed. Never below a
+    recorded ``v0``: a limit under it would make the start itself infeasible (USA_US101-3_3 starts at
+    9.65 m/s with a goal interval up to 8.6 m/s); the interval binds the arrival (``GoalRegion.speed``).
+    """
+    recorded = v0 is not None and float(v0) >= MIN_DESIRED_SPEED
+    v = float(v0) if recorded else DEFAULT_DESIRED_SPEED
     if speed_window is not None:
-        v = min(max(v, speed_window[0]), speed_window[1])
+        # the default (for a standing car) is ours to choose: into the goal's interval
+        v = max(v if recorded else min(v, speed_window[1]), speed_window[0])
     return max(v, MIN_DESIRED_SPEED)
 
 
