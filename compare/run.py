@@ -9,11 +9,11 @@ Example::
     python -m compare.run --scenario all --dask tcp://HOST:8786   # on a running Dask cluster
     python -m compare.run --scenario all --resume              # after Ctrl-C: only the runs not recorded
 
-Per scenario the A* start is computed once (before any run, so a scenario without a route fails at
+Per scenario the initial path is computed once (before any run, so a scenario without one fails at
 once) and handed to every method (``initial=``); every method trains its own collision field from
 that start with its own seed. ``random`` plans each seed on its own ``random_city(seed)``.
 
-Every input is checked before anything is computed (options, sizes, scenarios, A* starts, the
+Every input is checked before anything is computed (options, sizes, scenarios, initial paths, the
 output folder, the Dask scheduler): bad input is reported on one stderr line with exit status 2.
 
 Outputs in ``--out`` (default ``results/<scenario>/``; one sub-folder per scenario for ``all`` or a
@@ -283,7 +283,7 @@ def _folder(out: Path | None, group: Group, n_groups: int) -> Path:
 # ----------------------------------------------------------------------------- the sweep
 @dataclass
 class Plan:
-    """What a sweep will run: the specs, and per group its scenarios, A* starts and A* times."""
+    """What a sweep will run: the specs, and per group its scenarios, initial paths and their times."""
 
     specs: list[sweep.RunSpec]
     scenarios: dict[str, dict[str, Any]]  # group label -> scenario name -> Scenario
@@ -464,8 +464,9 @@ def footer(group: Group, s: Settings, astar_seconds: dict[str, float]) -> list[s
     astar = ", ".join(f"{v:.2f} s" for v in astar_seconds.values())
     lines = [
         "time: the method's own time (field training + build + solve + verification), without the shared "
-        f"A* start ({astar});",
-        "every field-based method trains its own collision field from the same A* start with its own seed; "
+        f"initial path ({astar});",
+        "every method starts from the same heading-aware initial path; each field-based method trains its "
+        "own collision field from it with its own seed; "
         "collision-free is the exact geometry on the densified trajectory, moving car included;",
         "clearance to car: smallest ego-to-moving-car distance over the trajectory (m); "
         "residuals: max over poses; cost: trajectory_cost of the final trajectory (same for every method).",

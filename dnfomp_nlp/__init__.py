@@ -28,6 +28,10 @@ from field.threads import apply_default_threads
 #: public name -> the submodule that defines it
 _LAZY = {
     "astar_trajectory": "dnfomp_nlp.astar",
+    "initial_trajectory": "dnfomp_nlp.initial_path",
+    "InitialPathConfig": "dnfomp_nlp.initial_path",
+    "time_profile": "dnfomp_nlp.initial_path",
+    "TRAFFIC_CASES": "dnfomp_nlp.traffic",
     "CollisionReport": "dnfomp_nlp.geometry",
     "check_trajectory": "dnfomp_nlp.geometry",
     "collision_mask": "dnfomp_nlp.geometry",
@@ -51,6 +55,10 @@ _LAZY = {
 
 __all__ = [
     "METHODS",
+    "TRAFFIC_CASES",
+    "InitialPathConfig",
+    "initial_trajectory",
+    "time_profile",
     "SCENARIOS",
     "CollisionReport",
     "EgoSpec",

@@ -203,7 +203,7 @@ def test_sigint_in_every_phase_of_a_run(tmp_path, phase, method, extra):
 
 @pytest.mark.slow
 def test_sigint_before_any_run_exits_130_and_records_nothing(tmp_path):
-    code, err, stop_s, *_ = _interrupt_in("dnfomp_nlp.astar:astar_trajectory",
+    code, err, stop_s, *_ = _interrupt_in("dnfomp_nlp.planning:initial_path",
                                          [*QUICK, "--methods", "adam", "--out", str(tmp_path)])
     assert code == 130 and "before any run" in err, err
     assert stop_s < 2.0
