@@ -53,6 +53,9 @@ class FactoredConfig:
     gate_sharpness (1/s), gate_depth (logit units): the existence gate's sigmoid and how far below the
     boundary an absent obstacle's logit goes. use_cache: read and write map fields in the user cache
     (``field.cache``); False trains afresh every time (``--no-cache``). map: the map field's training.
+    pair_path: a pair field saved by ``field.pair.save_pair_field`` (None: the shipped one).
+    softplus_beta: beta of the collision penalty ``softplus_beta(F)`` with these fields (None: the
+    method's ``weights.softplus_beta``, which the per-plan field uses).
     """
 
     max_obstacles: int = 8
@@ -63,6 +66,8 @@ class FactoredConfig:
     gate_depth: float = 50.0
     use_cache: bool = True
     map: Any = field(default_factory=_map_train_config)
+    pair_path: str | None = None
+    softplus_beta: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.max_obstacles, bool) or self.max_obstacles < 1:
@@ -70,23 +75,158 @@ class FactoredConfig:
         for name in ("obstacle_radius", "obstacle_dt", "gate_sharpness", "gate_depth"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.softplus_beta is not None and not self.softplus_beta > 0:
+            raise ValueError(f"softplus_beta must be positive or None, got {self.softplus_beta}")
         if not self.horizon_pad >= 0:
             raise ValueError(f"horizon_pad must be >= 0, got {self.horizon_pad}")
+
+
+#: what :class:`FootprintDistance` computes, in the map-field cache key (change it with the definition)
+FOOTPRINT_DISTANCE_VERSION = "footprint-distance/1"
+
+
+class FootprintDistance:
+    """The static map's signed distance of the ego footprint: ``poses (K, 3) -> (K,)`` m.
+
+    The minimum, over points on the footprint, of the restricted set's signed distance there: the
+    union of the static obstacles, the outside of the drivable area and the outside of the map
+    bounds. The points: the footprint's edges every ``edge_spacing`` m (corners included) and, where
+    an edge point is inside the set, an interior grid every ``interior_spacing`` m. Positive when
+    free (the footprint's distance to the set, overestimated by at most
+    ``sqrt(d^2 + (edge_spacing / 2)^2) - d`` at distance d where a corner of the set points at an
+    edge), negative when colliding (minus the depth of the deepest sampled footprint point: it grows
+    with penetration). A set component wholly inside the footprint, touching no edge, is missed
+    (positive): the caller's exact labels overrule the sign (``field.losses.signed_by_label``).
+
+    The static regions' distances come from exact signed-distance grids (``geometry._truncated_sdf``,
+    spacing ``grid_spacing`` m, read bilinearly), the bounds' analytically; everything is clipped to
+    ``[-cutoff, cutoff]`` m, and poses whose centre is farther than ``cutoff`` plus the footprint's
+    circumradius from the set are answered ``cutoff`` without sampling.
+    """
+
+    def __init__(
+        self,
+        scenario,
+        cutoff: float,
+        grid_spacing: float = 0.2,
+        edge_spacing: float = 0.2,
+        interior_spacing: float = 0.5,
+        chunk: int = 8192,
+    ) -> None:
+        from dnfomp_nlp.geometry import _static, _truncated_sdf
+
+        for name, v in (("cutoff", cutoff), ("grid_spacing", grid_spacing), ("edge_spacing", edge_spacing),
+                        ("interior_spacing", interior_spacing)):
+            if not v > 0:
+                raise ValueError(f"FootprintDistance {name} must be positive, got {v}")
+        geo = _static(scenario)
+        self.bounds = tuple(float(b) for b in scenario.bounds)
+        self.cutoff, self.chunk = float(cutoff), int(chunk)
+        length, width = scenario.ego.length, scenario.ego.width
+        self.edge_points = rectangle_edge_points(length, width, edge_spacing)
+        self.interior_points = rectangle_interior_points(length, width, interior_spacing)
+        self.radius = 0.5 * math.hypot(length, width)
+        xmin, ymin, xmax, ymax = self.bounds
+        pad = self.radius + 2 * grid_spacing
+        self.h = float(grid_spacing)
+        self.origin = (xmin - pad, ymin - pad)
+        xs = np.arange(xmin - pad, xmax + pad + self.h, self.h)
+        ys = np.arange(ymin - pad, ymax + pad + self.h, self.h)
+        sd = None
+        for region in geo.regions:
+            r = _truncated_sdf(region.geom, xs, ys, self.cutoff + 2 * self.h)
+            sd = r if sd is None else np.minimum(sd, r)
+        self.sd = None if sd is None else sd.astype(np.float32)
+
+    def point_distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Signed distance (m) of points ``x, y`` (equal shapes) to the restricted set, clipped."""
+        from scipy.ndimage import map_coordinates
+
+        xmin, ymin, xmax, ymax = self.bounds
+        d = np.minimum(np.minimum(x - xmin, xmax - x), np.minimum(y - ymin, ymax - y))
+        if self.sd is not None:
+            coords = [((x - self.origin[0]) / self.h).ravel(), ((y - self.origin[1]) / self.h).ravel()]
+            g = map_coordinates(self.sd, coords, order=1, mode="nearest", prefilter=False)
+            d = np.minimum(d, g.reshape(np.shape(x)))
+        return np.clip(d, -self.cutoff, self.cutoff)
+
+    def _footprint_min(self, p: np.ndarray, local: np.ndarray) -> np.ndarray:
+        c, s = np.cos(p[:, 2])[:, None], np.sin(p[:, 2])[:, None]
+        lx, ly = local[None, :, 0], local[None, :, 1]
+        x = p[:, 0][:, None] + c * lx - s * ly
+        y = p[:, 1][:, None] + s * lx + c * ly
+        return self.point_distance(x, y).min(axis=1)
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        p = np.asarray(poses, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] < 3:
+            raise ValueError(f"poses must have shape (K, 3) with columns x, y, theta; got {p.shape}")
+        out = self.point_distance(p[:, 0], p[:, 1])
+        near = np.flatnonzero(out - self.radius < self.cutoff)
+        for start in range(0, near.size, self.chunk):
+            idx = near[start : start + self.chunk]
+            d = self._footprint_min(p[idx], self.edge_points)
+            inside = d <= 0
+            if np.any(inside) and len(self.interior_points):
+                d[inside] = np.minimum(d[inside], self._footprint_min(p[idx[inside]], self.interior_points))
+            out[idx] = d
+        return out
+
+
+def rectangle_edge_points(length: float, width: float, spacing: float) -> np.ndarray:
+    """``(M, 2)`` points (m, footprint frame, x along the heading) on the edges of the ``length`` x
+    ``width`` rectangle centred at 0, at most ``spacing`` apart, corners included."""
+    hl, hw = 0.5 * length, 0.5 * width
+    ex = np.linspace(-hl, hl, max(2, math.ceil(length / spacing) + 1))
+    ey = np.linspace(-hw, hw, max(2, math.ceil(width / spacing) + 1))[1:-1]
+    edges = [np.c_[ex, np.full_like(ex, side * hw)] for side in (-1, 1)]
+    edges += [np.c_[np.full_like(ey, side * hl), ey] for side in (-1, 1)]
+    return np.concatenate(edges)
+
+
+def rectangle_interior_points(length: float, width: float, spacing: float) -> np.ndarray:
+    """``(M, 2)`` points strictly inside the rectangle on a grid at most ``spacing`` apart (M may be 0)."""
+    hl, hw = 0.5 * length, 0.5 * width
+    ix = np.linspace(-hl, hl, max(2, math.ceil(length / spacing) + 1))[1:-1]
+    iy = np.linspace(-hw, hw, max(2, math.ceil(width / spacing) + 1))[1:-1]
+    gx, gy = np.meshgrid(ix, iy, indexing="ij")
+    return np.c_[gx.ravel(), gy.ravel()]
 
 
 def map_field_for(scenario, config: FactoredConfig):
     """The cached (or freshly trained) map field of ``scenario``'s static map and ego footprint.
 
-    Returns ``field.cache.CacheResult`` (``.model``, ``.loaded``, ``.meta`` with the training report).
+    With ``config.map.loss == "distance"`` the field regresses :class:`FootprintDistance` (signed by
+    the exact labels); its definition is part of the cache key. Returns ``field.cache.CacheResult``
+    (``.model``, ``.loaded``, ``.meta`` with the training report).
     """
     from field.map_field import load_or_train_map_field
 
     def labels(poses: np.ndarray) -> np.ndarray:
         return collision_mask(scenario, poses, include_moving=False)
 
+    key, target = static_key(scenario), None
+    if config.map.loss == "distance":
+        m = config.map
+        # distances beyond what the clipped target can tell apart need no exact value
+        reach = max(m.clip_free, m.clip_inside) * m.tau
+        key = f"{key}:{FOOTPRINT_DISTANCE_VERSION}"
+        target = _LazyTarget(scenario, reach + 0.5)
     return load_or_train_map_field(
-        labels, scenario.bounds, static_key(scenario), config.map, use_cache=config.use_cache
+        labels, scenario.bounds, key, config.map, use_cache=config.use_cache, target_fn=target
     )
+
+
+class _LazyTarget:
+    """A :class:`FootprintDistance` built on its first call (a cached map field never needs it)."""
+
+    def __init__(self, scenario, cutoff: float) -> None:
+        self.scenario, self.cutoff, self.fn = scenario, cutoff, None
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        if self.fn is None:
+            self.fn = FootprintDistance(self.scenario, self.cutoff)
+        return self.fn(poses)
 
 
 def select_obstacles(scenario, route: np.ndarray, config: FactoredConfig) -> tuple[int, ...]:

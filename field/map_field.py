@@ -30,6 +30,7 @@ import torch
 
 from field.cache import CacheResult, cache_key, load_or_train
 from field.encodings import FourierMapEncoding, GridMapEncoding
+from field.losses import FIELD_LOSSES, distance_target, field_loss, profile, signed_by_label, xy_slopes
 from field.network import FieldNetwork
 
 MAP_ENCODINGS = ("grid", "fourier")
@@ -82,6 +83,12 @@ class MapTrainConfig:
         pool_size, pool_per_m2, pool_sigma, pool_sigma_theta, pool_bisections: the boundary pool's
             uniform poses (at least pool_size, and pool_per_m2 per m^2 of the bounds), partner offsets
             and bisection steps (the boundary is located to pool_sigma / 2^bisections).
+        loss: "bce" (a classifier of the labels) or "distance": the logit regressed onto
+            ``clip(-sd / tau, -clip_free, clip_inside)`` of the caller's signed distance sd (m, the
+            ``target_fn`` of :func:`train_map_field`, signed by the exact labels) plus ``cls_weight``
+            times the BCE (:mod:`field.losses`): a distance-like logit, slope 1 / tau per m across the
+            boundary, the same zero level set. tau (m per logit unit), clip_free, clip_inside (logit
+            units), cls_weight: see above.
         pos_weight: BCE weight of colliding poses (2: fewer missed collisions for a few more false
             alarms; on crossing it took the missed collisions within 1 m of the boundary from 3.0 %
             to 2.4 %, and beyond 0.1 m of it from 0.7 % to 0.3 %).
@@ -118,6 +125,11 @@ class MapTrainConfig:
     pool_sigma: float = 1.0
     pool_sigma_theta: float = 0.3
     pool_bisections: int = 6
+    loss: str = "bce"
+    tau: float = 0.25
+    clip_free: float = 8.0
+    clip_inside: float = 12.0
+    cls_weight: float = 0.1
     pos_weight: float = 2.0
     n_heldout: int = 50_000
     n_heldout_boundary: int = 20_000
@@ -146,7 +158,12 @@ class MapTrainConfig:
             "band",
             "n_boundary_set",
             "n_uniform_set",
+            "tau",
+            "clip_free",
+            "clip_inside",
         )
+        if self.loss not in FIELD_LOSSES:
+            raise ValueError(f"MapTrainConfig.loss must be one of {FIELD_LOSSES}, got {self.loss!r}")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"MapTrainConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -159,6 +176,7 @@ class MapTrainConfig:
             "grid_init_std",
             "pool_per_m2",
             "uniform_per_m2",
+            "cls_weight",
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"MapTrainConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -385,18 +403,30 @@ def _lr_factor(cfg: MapTrainConfig, step: int) -> float:
 
 
 def train_map_field(
-    label_fn, bounds, config: MapTrainConfig | None = None, log_every: int = 0, evaluate: bool = True
+    label_fn,
+    bounds,
+    config: MapTrainConfig | None = None,
+    log_every: int = 0,
+    evaluate: bool = True,
+    target_fn=None,
 ) -> tuple[MapField, dict]:
     """Train a map field over ``bounds`` (xmin, ymin, xmax, ymax, m) on ``label_fn``'s labels.
 
     ``label_fn``: ``poses (K, 3) ndarray (x, y, theta) -> (K,) bool``, True = collision (the
     caller's exact geometry; a safety margin is the caller's choice of footprint).
+    ``target_fn``: ``poses (K, 3) -> (K,)`` signed distance (m, positive when free, a penetration
+    measure when colliding) of the same footprint, needed by ``config.loss == "distance"``; its sign
+    is overruled by the labels (:func:`field.losses.signed_by_label`).
 
     Returns ``(model, report)``: the report holds the config, the detected theta period, the
     boundary-pool size, training seconds (wall and CPU of this process; label time apart), the
     final loss and, with ``evaluate``, :func:`evaluate_map_field` on a held-out set.
     """
     cfg = config if config is not None else MapTrainConfig()
+    if cfg.loss == "distance" and not callable(target_fn):
+        raise ValueError(
+            "MapTrainConfig.loss='distance' needs target_fn: poses (K, 3) -> (K,) signed distance, m"
+        )
     bounds = tuple(float(b) for b in bounds)
     label = Labeller(label_fn)
     rng = np.random.default_rng(cfg.seed)
@@ -423,6 +453,12 @@ def train_map_field(
     )
     ys = label(xs)
     data_x, data_y = torch.from_numpy(xs).float(), torch.from_numpy(ys).float()
+    data_t, target_seconds = None, 0.0
+    if cfg.loss == "distance":
+        t0 = time.perf_counter()
+        sd = signed_by_label(_call_target(target_fn, xs), ys)
+        data_t = torch.from_numpy(distance_target(sd, cfg.tau, cfg.clip_free, cfg.clip_inside)).float()
+        target_seconds = time.perf_counter() - t0
     data_seconds = time.perf_counter() - wall
     grid_params = [p for name, p in model.named_parameters() if name == "encoding.grid"]
     other = [p for name, p in model.named_parameters() if name != "encoding.grid"]
@@ -446,7 +482,7 @@ def train_map_field(
             g["lr"] = g["base"] * f
         logits = model(data_x[idx])
         y = data_y[idx]
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, pos_weight=pos_weight)
+        loss = field_loss(logits, y, None if data_t is None else data_t[idx], pos_weight, cfg.cls_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -466,6 +502,7 @@ def train_map_field(
         "train_cpu_seconds": time.process_time() - cpu,
         "pool_seconds": pool_seconds,
         "data_seconds": data_seconds,
+        "target_seconds": target_seconds,
         "n_train_set": int(len(xs)),
         "label_seconds": label.seconds,
         "label_poses": label.poses,
@@ -477,7 +514,38 @@ def train_map_field(
         report["accuracy"] = evaluate_map_field(
             model, label, cfg.n_heldout, cfg.band, seed=cfg.seed + 1, n_boundary=cfg.n_heldout_boundary
         )
+        if target_fn is not None and cfg.n_heldout_boundary:
+            report["logit_profile"] = map_logit_profile(
+                model, label, target_fn, cfg.tau, cfg.n_heldout_boundary, seed=cfg.seed + 2
+            )
     return model, report
+
+
+def _call_target(target_fn, poses: np.ndarray) -> np.ndarray:
+    sd = np.asarray(target_fn(poses), dtype=np.float64)
+    if sd.shape != (poses.shape[0],):
+        raise ValueError(f"target_fn returned shape {sd.shape}, expected ({poses.shape[0]},)")
+    if not np.all(np.isfinite(sd)):
+        raise ValueError("target_fn returned non-finite distances")
+    return sd
+
+
+def map_logit_profile(
+    model: MapField, label_fn, target_fn, tau: float, n: int = 20_000, seed: int = 2
+) -> dict:
+    """How distance-like a map field is (:func:`field.losses.profile`) on ``n`` poses drawn around a
+    fresh boundary pool (N(0, 1.5^2) m in x, y): sd from ``target_fn``, signed by ``label_fn``."""
+    label = label_fn if isinstance(label_fn, Labeller) else Labeller(label_fn)
+    rng = np.random.default_rng(seed)
+    pool = boundary_pool(label, model.bounds, max(10 * n, 100_000), 1.0, 0.3, 6, rng)
+    if not len(pool):
+        return {}
+    p = pool[rng.integers(len(pool), size=n)]
+    p[:, :2] += 1.5 * rng.standard_normal((n, 2))
+    p = _clip_to(model.bounds, p)
+    sd = signed_by_label(_call_target(target_fn, p), label(p))
+    logits, slopes = xy_slopes(model, p)
+    return profile(logits, slopes, sd, tau)
 
 
 def load_or_train_map_field(
@@ -489,11 +557,13 @@ def load_or_train_map_field(
     use_cache: bool = True,
     cache_dir=None,
     log_every: int = 0,
+    target_fn=None,
 ) -> CacheResult:
     """The map field of ``key`` from the cache, or trained by :func:`train_map_field` and cached.
 
     ``key``: the caller's hash of what the labels depend on (static geometry, ego footprint and
-    margin; see :func:`field.cache.cache_key`). The file name also hashes ``bounds`` and ``config``,
+    margin, and the target function's definition when it is used; see :func:`field.cache.cache_key`).
+    The file name also hashes ``bounds`` and ``config``,
     so a changed field configuration never loads a stale field. ``result.meta`` is the training
     report (config, accuracy, seconds); ``result.loaded`` says whether training was skipped.
     """
@@ -502,7 +572,7 @@ def load_or_train_map_field(
     full_key = cache_key("map_field", key, bounds, cfg)
     return load_or_train(
         full_key,
-        lambda: train_map_field(label_fn, bounds, cfg, log_every=log_every),
+        lambda: train_map_field(label_fn, bounds, cfg, log_every=log_every, target_fn=target_fn),
         use_cache=use_cache,
         cache_dir=cache_dir,
         classes={"MapField": MapField},

@@ -29,9 +29,11 @@ import torch
 
 from field import rectangles
 from field.encodings import PairEncoding
+from field.losses import FIELD_LOSSES, distance_target, field_loss, profile, xy_slopes
 from field.network import FieldNetwork, load_network, save_network
 
 PAIR_INPUTS = PairEncoding.input_names
+PAIR_LOSSES = FIELD_LOSSES
 
 
 class PairField(FieldNetwork):
@@ -124,8 +126,15 @@ class PairTrainConfig:
             be free).
         hard_fraction, hard_capacity, hard_jitter: share re-drawn from a buffer of the last
             hard_capacity misclassified samples, moved by N(0, hard_jitter^2) in (dx, dy).
-        label_temperature: 0 trains on hard labels; t > 0 on the soft label sigmoid(-sd / t) of the
-            exact signed distance sd, so that near the boundary the logit approaches -sd / t.
+        loss: "bce" trains a classifier (binary cross-entropy on the labels: logits grow steep and
+            large, +-20..80); "distance" regresses the logit onto the clipped scaled signed distance
+            ``F* = clip(-sd / tau, -clip_free, clip_inside)`` (Huber loss, unit threshold) plus
+            ``cls_weight`` times the BCE, so that the logit is distance-like (slope 1 / tau per m
+            across the contact boundary, growing with the penetration depth) with the same zero
+            level set. tau (m per logit unit), clip_free, clip_inside (logit units): see above.
+        label_temperature: with loss "bce": 0 trains on hard labels; t > 0 on the soft label
+            sigmoid(-sd / t) of the exact signed distance sd, so that near the boundary the logit
+            approaches -sd / t.
         pos_weight: BCE weight of overlapping samples.
         n_heldout: size of each held-out set of the accuracy report.
         seed: seed of the sampling and of the held-out sets' generator (seed + 1).
@@ -143,6 +152,11 @@ class PairTrainConfig:
     hard_fraction: float = 0.1
     hard_capacity: int = 20000
     hard_jitter: float = 0.02
+    loss: str = "bce"
+    tau: float = 0.25
+    clip_free: float = 8.0
+    clip_inside: float = 40.0
+    cls_weight: float = 0.1
     label_temperature: float = 0.0
     pos_weight: float = 1.0
     n_heldout: int = 100_000
@@ -158,10 +172,15 @@ class PairTrainConfig:
             "hard_capacity",
             "pos_weight",
             "n_heldout",
+            "tau",
+            "clip_free",
+            "clip_inside",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PairTrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("uniform_margin", "hard_jitter", "label_temperature"):
+        if self.loss not in PAIR_LOSSES:
+            raise ValueError(f"PairTrainConfig.loss must be one of {PAIR_LOSSES}, got {self.loss!r}")
+        for name in ("uniform_margin", "hard_jitter", "label_temperature", "cls_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PairTrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         shares = (self.boundary_fraction, self.far_fraction, self.hard_fraction)
@@ -226,12 +245,14 @@ def sample_far(ranges, n, rng, radius) -> np.ndarray:
     return _with_pose(xy, rng.uniform(-math.pi, math.pi, n), sample_sizes(ranges, n, rng))
 
 
-def _targets(x: np.ndarray, temperature: float) -> tuple[np.ndarray, np.ndarray]:
+def _targets(x: np.ndarray, cfg: PairTrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(BCE target, label, regression target or None) of samples ``x``."""
     sd = rectangles.signed_distance(x)
     label = sd <= 0
-    if temperature > 0:
-        return 1 / (1 + np.exp(np.clip(sd / temperature, -50, 50))), label
-    return label.astype(np.float64), label
+    reg = distance_target(sd, cfg.tau, cfg.clip_free, cfg.clip_inside) if cfg.loss == "distance" else None
+    if cfg.loss == "bce" and cfg.label_temperature > 0:
+        return 1 / (1 + np.exp(np.clip(sd / cfg.label_temperature, -50, 50))), label, reg
+    return label.astype(np.float64), label, reg
 
 
 def _lr(cfg: PairTrainConfig, step: int) -> float:
@@ -274,12 +295,16 @@ def train_pair_field(
             parts.append(h)
         parts.append(sample_uniform(ranges, cfg.batch - sum(len(p) for p in parts), rng, cfg.uniform_margin))
         x = np.concatenate(parts)
-        target, label = _targets(x, cfg.label_temperature)
+        target, label, reg = _targets(x, cfg)
         for group in opt.param_groups:
             group["lr"] = _lr(cfg, step)
         logits = model(torch.from_numpy(x).float())
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(
-            logits, torch.from_numpy(target).float(), pos_weight=pos_weight
+        loss = field_loss(
+            logits,
+            torch.from_numpy(target).float(),
+            None if reg is None else torch.from_numpy(reg).float(),
+            pos_weight,
+            cfg.cls_weight,
         )
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -301,6 +326,7 @@ def train_pair_field(
         "final_loss": loss_value,
         "history": history,
         "accuracy": evaluate_pair_field(model, n=cfg.n_heldout, seed=cfg.seed + 1),
+        "logit_profile": logit_profile(model, cfg.tau, n=min(cfg.n_heldout, 20_000), seed=cfg.seed + 2),
     }
     return model, report
 
@@ -366,6 +392,20 @@ def evaluate_pair_field(
             sel = sd > 1.0
             out["far>1m"] = _rates(pred[sel], label[sel])
     return out
+
+
+def logit_profile(
+    model: PairField, tau: float, n: int = 20_000, seed: int = 2, ranges: dict | None = None
+) -> dict:
+    """How distance-like the logit is (:func:`field.losses.profile`) on ``n`` samples moved from the
+    contact boundary along its normal by U(-2, 4) m, sizes uniform over ``ranges`` (the model's)."""
+    rng = np.random.default_rng(seed)
+    ranges = model.ranges if ranges is None else ranges
+    x = _with_pose(np.zeros((n, 2)), rng.uniform(-math.pi, math.pi, n), sample_sizes(ranges, n, rng))
+    pts, normals = rectangles.boundary_points(x, rng)
+    x[:, :2] = pts + normals * rng.uniform(-2.0, 4.0, (n, 1))
+    logits, slopes = xy_slopes(model, x)
+    return profile(logits, slopes, rectangles.signed_distance(x), tau)
 
 
 # ---------------------------------------------------------------------------------------------

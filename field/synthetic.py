@@ -44,6 +44,26 @@ def label(poses: np.ndarray, dynamic: bool = True) -> np.ndarray:
     return out
 
 
+def _signed_to_box(px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of points to the static box: positive outside, minus the depth inside."""
+    inside = np.minimum.reduce([px - BOX[0], BOX[2] - px, py - BOX[1], BOX[3] - py])
+    return np.where(inside > 0, -inside, _dist_to_box(px, py))
+
+
+def static_distance(poses: np.ndarray) -> np.ndarray:
+    """``(K,)`` signed distance (m) of the ego's discs to the static map (the box and the outside of the
+    map): the smallest over the discs of (centre's signed distance - radius); negative when colliding,
+    so its sign is ``label(poses, dynamic=False)``'s."""
+    p = np.asarray(poses, dtype=np.float64)
+    out = np.full(p.shape[0], np.inf)
+    for off in EGO_OFFSETS:
+        cx = p[:, 0] + off * np.cos(p[:, 2])
+        cy = p[:, 1] + off * np.sin(p[:, 2])
+        edge = np.minimum.reduce([cx - BOUNDS[0], BOUNDS[2] - cx, cy - BOUNDS[1], BOUNDS[3] - cy])
+        out = np.minimum(out, np.minimum(edge, _signed_to_box(cx, cy)) - EGO_RADIUS)
+    return out
+
+
 def trajectory(n: int = 100, offset: float = 0.0) -> np.ndarray:
     """``(n, 4)`` reference trajectory; ``offset`` (m) shifts it perpendicular to its direction."""
     s = np.linspace(0.0, 1.0, n)

@@ -28,6 +28,7 @@ import torch  # noqa: E402
 import field  # noqa: E402
 from field.encodings import PairEncoding  # noqa: E402
 from field.pair import (  # noqa: E402
+    PAIR_LOSSES,
     PairField,
     PairTrainConfig,
     load_pair_field,
@@ -69,6 +70,17 @@ def _summary(report: dict) -> str:
         lines.append(
             f"  {key:18s} n={a['n']:7d} accuracy {a['accuracy']:.4f}  fnr {a['fnr']:.4f}  fpr {a['fpr']:.4f}"
         )
+    prof = report.get("logit_profile")
+    if prof:
+        lines.append("  logit by signed distance (m): median logit, gradient norm median / p95 (1/m)")
+        for b in prof["bands"]:
+            lo, hi = b["sd_m"]
+            lines.append(
+                f"    [{lo:+.2f}, {hi:+.2f})  {b['logit_median']:8.2f}  "
+                f"{b['slope_median']:7.2f} / {b['slope_p95']:7.2f}"
+            )
+        e = prof["distance_error_m"]
+        lines.append(f"  |-tau F - sd| within 1 m: median {e['median']:.3f} m, p95 {e['p95']:.3f} m")
     return "\n".join(lines)
 
 
@@ -79,6 +91,12 @@ def main(argv=None) -> int:
     ap.add_argument("--hidden", default="64,64,64", help="hidden widths, comma-separated")
     ap.add_argument("--activation", default="softplus", choices=sorted(field.ACTIVATIONS))
     ap.add_argument("--n-heldout", type=int, default=PairTrainConfig.n_heldout)
+    ap.add_argument("--loss", default=PairTrainConfig.loss, choices=PAIR_LOSSES)
+    ap.add_argument("--tau", type=float, default=PairTrainConfig.tau, help="m per logit unit (distance loss)")
+    ap.add_argument("--clip-free", type=float, default=PairTrainConfig.clip_free)
+    ap.add_argument("--clip-inside", type=float, default=PairTrainConfig.clip_inside)
+    ap.add_argument("--cls-weight", type=float, default=PairTrainConfig.cls_weight)
+    ap.add_argument("--gap-scale", type=float, default=PairEncoding().gap_scale, help="m, gap features")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--timing-repeats", type=int, default=20)
     ap.add_argument("--bench-only", action="store_true", help="only time the export of the field at --out")
@@ -96,8 +114,18 @@ def main(argv=None) -> int:
             print(f"updated export_cpu_ms in {path}")
         return 0
     hidden = tuple(int(h) for h in args.hidden.split(","))
-    model = PairField(PairEncoding(), activation=args.activation, hidden=hidden, seed=args.seed)
-    cfg = PairTrainConfig(steps=args.steps, seed=args.seed, n_heldout=args.n_heldout)
+    encoding = PairEncoding(gap_scale=args.gap_scale)
+    model = PairField(encoding, activation=args.activation, hidden=hidden, seed=args.seed)
+    cfg = PairTrainConfig(
+        steps=args.steps,
+        seed=args.seed,
+        n_heldout=args.n_heldout,
+        loss=args.loss,
+        tau=args.tau,
+        clip_free=args.clip_free,
+        clip_inside=args.clip_inside,
+        cls_weight=args.cls_weight,
+    )
     model, report = train_pair_field(cfg, model, log_every=max(1, args.steps // 10))
     model.eval()
     report["command"] = "python scripts/train_pair_field.py " + " ".join(

@@ -165,3 +165,59 @@ def test_city_map_field_is_accurate_near_roads():
     assert beyond["accuracy"] > 0.99 and beyond["fnr"] < 0.01
     # the exported trained field says the same as torch
     field.check_field_parity(model, n=200, k=100)
+
+
+DISTANCE = dict(SMALL, loss="distance", tau=0.25, clip_free=8.0, clip_inside=12.0, cls_weight=1.0)
+
+
+def test_distance_loss_needs_a_target_and_gives_a_distance_like_logit():
+    with pytest.raises(ValueError, match="target_fn"):
+        train_map_field(_label, BOUNDS, MapTrainConfig(**{**DISTANCE, "steps": 2}))
+    with pytest.raises(ValueError, match="loss"):
+        MapTrainConfig(loss="mse")
+    with pytest.raises(ValueError, match="target_fn returned shape"):
+        tiny = MapTrainConfig(**{**DISTANCE, "steps": 2})
+        train_map_field(_label, BOUNDS, tiny, target_fn=lambda p: p[:3, 0])
+    model, report = train_map_field(_label, BOUNDS, MapTrainConfig(**DISTANCE), target_fn=syn.static_distance)
+    acc = report["accuracy"]
+    assert acc["overall"]["accuracy"] > 0.98 and acc["boundary_set_beyond_fine"]["accuracy"] > 0.9
+    bands = {tuple(b["sd_m"]): b for b in report["logit_profile"]["bands"]}
+    # across the boundary the slope is about 1 / tau = 4 per m (a classifier's is 50-250)
+    for band in ((-0.25, 0.0), (0.0, 0.25)):
+        assert 2.0 < bands[band]["slope_median"] < 8.0
+    # the logit keeps growing with penetration and falls with clearance, moderately
+    assert bands[(-1.0, -0.5)]["logit_median"] > bands[(-0.25, 0.0)]["logit_median"] + 1.0
+    assert bands[(0.5, 1.0)]["logit_median"] < bands[(0.0, 0.25)]["logit_median"] - 1.0
+    assert report["logit_profile"]["distance_error_m"]["median"] < 0.15
+    field.check_field_parity(model, n=100, k=50)
+
+
+def test_footprint_distance_matches_the_exact_clearance_and_the_labels():
+    pytest.importorskip("shapely")
+    from dnfomp_nlp.factored import FootprintDistance
+    from dnfomp_nlp.geometry import clearances, collision_mask
+    from dnfomp_nlp.scenario import EgoSpec, Scenario, StartGoalPose
+
+    # a road with a block (corners the footprint can point at) and a drivable area
+    walls = [[[0, -10], [120, -10], [120, 0], [0, 0]], [[40, 8], [60, 8], [70, 20], [40, 20]]]
+    drivable = [[[0, -10], [120, -10], [120, 24], [0, 24]]]
+    sc = Scenario("road", (0.0, -10.0, 120.0, 24.0), walls, drivable, EgoSpec(),
+                  StartGoalPose(10.0, 3.5, 0.0), StartGoalPose(100.0, 3.5, 0.0), ())
+    fd = FootprintDistance(sc, cutoff=3.0)
+    rng = np.random.default_rng(0)
+    p = np.column_stack([rng.uniform(0, 120, 3000), rng.uniform(-10, 24, 3000), rng.uniform(-3, 3, 3000)])
+    d = fd(p)
+    hit = collision_mask(sc, p, include_moving=False)
+    free = ~hit
+    exact, _ = clearances(sc, np.column_stack([p, np.zeros(len(p))]))
+    err = d[free] - np.minimum(exact[free], 3.0)
+    # free: the footprint's clearance (overestimated by at most ~ edge spacing / 2 at corners)
+    assert np.all(err > -1e-3) and np.all(err < 0.11) and np.median(np.abs(err)) < 1e-3
+    assert np.all(d[free] > 0)
+    # colliding: a penetration depth, 0 < -d <= cutoff, larger deeper in
+    assert np.mean(d[hit] <= 0) > 0.99 and d.min() >= -3.0
+    deep = np.array([[50.0, 14.0, 0.0], [50.0, 9.5, 0.0]])  # centre 6 m / 1.5 m inside the block
+    dd = fd(deep)
+    assert dd[0] < dd[1] < 0
+    with pytest.raises(ValueError, match="cutoff"):
+        FootprintDistance(sc, cutoff=0.0)
