@@ -25,7 +25,8 @@ import numpy as np
 
 from dnfomp_nlp.geometry import collision_mask
 from dnfomp_nlp.registry import METHODS, MethodOutput, register_method
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import cumulative_arclength, wrap_angle
 from formulations.status import Status
 
 try:
@@ -95,7 +96,7 @@ def _timed(xyth: np.ndarray, speed: float, n: int) -> Trajectory:
     """
     keep = np.concatenate([[True], np.hypot(np.diff(xyth[:, 0]), np.diff(xyth[:, 1])) > 1e-9])
     p = xyth[keep]
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(p[:, 0]), np.diff(p[:, 1])))])
+    s = cumulative_arclength(p[:, 0], p[:, 1])
     return Trajectory(p[:, 0], p[:, 1], p[:, 2], s / speed).respaced_arclength(n)
 
 

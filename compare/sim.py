@@ -32,7 +32,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import cumulative_arclength, wrap_angle
 
 G = 9.81  # m/s^2
 
@@ -259,7 +260,7 @@ class _Path:
     def build(cls, x: np.ndarray, y: np.ndarray, end_heading: float, extension: float) -> _Path:
         xe = np.append(x, x[-1] + extension * math.cos(end_heading))
         ye = np.append(y, y[-1] + extension * math.sin(end_heading))
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(xe), np.diff(ye)))])
+        s = cumulative_arclength(xe, ye)
         return cls(xe, ye, s)
 
     def project(self, px: float, py: float, s_hint: float, back: float, ahead: float) -> float:

@@ -21,7 +21,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from dnfomp_nlp.geometry import _static, _truncated_sdf
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import cumulative_arclength, wrap_angle
 
 _STEPS = ((1, 0), (0, 1), (1, 1), (1, -1))  # the other four are their reverses
 
@@ -166,7 +167,7 @@ def _shortcut(points: np.ndarray, free, xs, ys, window: int = 600, stride: int =
 
 
 def _resample(poly: np.ndarray, n: int) -> np.ndarray:
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
+    s = cumulative_arclength(poly[:, 0], poly[:, 1])
     sq = np.linspace(0.0, s[-1], n)
     return np.stack([np.interp(sq, s, poly[:, 0]), np.interp(sq, s, poly[:, 1])], axis=1)
 
@@ -244,5 +245,5 @@ def astar_trajectory(scenario, n_poses: int = 100, resolution: float = 0.5,
         )
     xy = _resample(poly, int(n_poses))
     theta = _headings(xy, st.theta, gl.theta)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    s = cumulative_arclength(xy[:, 0], xy[:, 1])
     return Trajectory(xy[:, 0], xy[:, 1], theta, s / ego.desired_speed)

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from formulations.se2 import as_poses
+
 #: prepared static maps kept, least recently used first out (a replanning loop reuses one)
 _STATIC_CACHE_SIZE = 8
 #: a node grid is worth building from this many poses on; fewer go straight to shapely
@@ -43,16 +45,7 @@ _DRIVABLE_WELD = 1e-3  # m
 
 # ----------------------------------------------------------------------------- footprints
 def _as_poses(poses) -> np.ndarray:
-    p = np.asarray(poses, dtype=float)
-    if p.ndim == 1 and p.size in (3, 4):
-        p = p[None, :]
-    if p.ndim != 2 or p.shape[1] not in (3, 4):
-        raise ValueError(f"poses must have shape (K, 4) with columns x, y, theta, t; got {p.shape}")
-    if p.shape[1] == 3:
-        p = np.concatenate([p, np.zeros((p.shape[0], 1))], axis=1)
-    if not np.all(np.isfinite(p)):
-        raise ValueError("poses contain non-finite values")
-    return p
+    return as_poses(poses)
 
 
 def rectangle_corners(x, y, theta, length: float, width: float) -> np.ndarray:

@@ -47,7 +47,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import cumulative_arclength, wrap_angle
 
 _TWO_PI = 2.0 * math.pi
 
@@ -1004,5 +1005,5 @@ def _to_trajectory(scenario, start, segs, n: int, shift: float = 0.0) -> Traject
     p[-1] = (gl.x, gl.y, p[-1, 2] + wrap_angle(gl.theta - p[-1, 2]))
     # times from the chords between the poses, as astar_trajectory: each segment is driven at
     # exactly the desired speed as the optimiser measures it
-    chords = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(p[:, 0]), np.diff(p[:, 1])))])
+    chords = cumulative_arclength(p[:, 0], p[:, 1])
     return Trajectory(p[:, 0], p[:, 1], p[:, 2], chords / scenario.ego.desired_speed)

@@ -20,7 +20,8 @@ import math
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import cumulative_arclength, wrap_angle
 
 CUSP_ANGLE = math.radians(60.0)
 CURVATURE_STEP = 0.3  # m between the points of a curvature triple
@@ -43,14 +44,14 @@ def _turns(xy: np.ndarray) -> np.ndarray:
 
 def _triple_curvatures(xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     """Curvature (T,) and |p2 - p1| + |p3 - p2| (T,) of the walk's triples along a polyline."""
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    s = cumulative_arclength(xy[:, 0], xy[:, 1])
     if s[-1] < 2 * step:
         return np.zeros(0), np.zeros(0)
     u = s / s[-1]
     spline = CubicSpline(u, xy)  # not-a-knot ends: no artificial straightening
     fine_u = np.linspace(0.0, 1.0, max(200, int(math.ceil(s[-1] / (0.1 * step)))))
     fine = spline(fine_u)
-    fine_s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine, axis=0).T))])
+    fine_s = cumulative_arclength(fine[:, 0], fine[:, 1])
     m = int(math.floor(fine_s[-1] / step)) + 1
     uq = np.interp(np.arange(m) * step, fine_s, fine_u)
     pts = spline(uq)

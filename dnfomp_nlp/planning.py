@@ -24,9 +24,10 @@ from dnfomp_nlp.initial_path import initial_trajectory, time_profile
 from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
 from formulations import interrupt
 from formulations.problem import residuals
+from formulations.se2 import wrap_angle
 from formulations.status import Status
 
 #: the verdicts a plan can get, best first

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dnfomp_nlp.trajectory import wrap_angle
 from formulations.problem import Problem
+from formulations.se2 import wrap_angle
 
 
 def _finite(name: str, value) -> float:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dnfomp_nlp.scenario import EgoSpec, MovingObstacle, Scenario, StartGoalPose
+from formulations.se2 import cumulative_arclength
 
 ROAD_WIDTH = 14.0  # m
 LANE_OFFSET = 3.5  # m from the road centre line to a lane centre
@@ -62,7 +63,7 @@ def timed_obstacle(points, speed: float, s_ref: float, t_ref: float, t_end: floa
     """
     pts = np.asarray(points, dtype=float)
     seg = np.diff(pts, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+    s = cumulative_arclength(pts[:, 0], pts[:, 1])
     head = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
     vertex_head = np.concatenate([[head[0]], 0.5 * (head[:-1] + head[1:]), [head[-1]]])
     t = np.arange(0.0, t_end + 1e-9, _SAMPLE_DT)

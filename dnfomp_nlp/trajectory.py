@@ -10,12 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formulations.se2 import cumulative_arclength, interp_poses
+
 _KEYS = ("x", "y", "theta", "t")
-
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Wrap angles (rad) into [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _as_readonly_1d(name: str, values) -> np.ndarray:
@@ -26,10 +23,6 @@ def _as_readonly_1d(name: str, values) -> np.ndarray:
         raise ValueError(f"Trajectory.{name} contains non-finite values")
     arr.setflags(write=False)
     return arr
-
-
-def _cumulative_arclength(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +93,7 @@ class Trajectory:
     @property
     def arclength(self) -> np.ndarray:
         """(N,) cumulative path length on (x, y), m."""
-        return _cumulative_arclength(self.x, self.y)
+        return cumulative_arclength(self.x, self.y)
 
     @property
     def length(self) -> float:
@@ -119,14 +112,7 @@ class Trajectory:
 
     # ----------------------------------------------------------------- interpolation
     def _interp(self, s_query: np.ndarray, s_nodes: np.ndarray) -> np.ndarray:
-        unwrapped = np.unwrap(self.theta)
-        cols = [
-            np.interp(s_query, s_nodes, self.x),
-            np.interp(s_query, s_nodes, self.y),
-            wrap_angle(np.interp(s_query, s_nodes, unwrapped)),
-            np.interp(s_query, s_nodes, self.t),
-        ]
-        return np.stack(cols, axis=1)
+        return interp_poses(s_query, s_nodes, self.poses)
 
     def at(self, t) -> np.ndarray:
         """Poses (K, 4) at times ``t`` (K,), s; holds the end poses outside [t0, tN]."""

@@ -8,7 +8,7 @@ poses by interpolation. Two readings of 'interpolation' are offered:
 - ``time``: poses interpolated at the uniform times from the current (t_i, pose_i) curve, which keeps
   the speed profile in the spacing of the poses.
 
-Headings are interpolated on the unwrapped sequence and wrapped back to (-pi, pi]. Start and goal poses
+Headings are interpolated on the unwrapped sequence and wrapped back to [-pi, pi). Start and goal poses
 and the start time are kept exactly. Segment quantities (Lagrange multipliers, one per segment) move
 with the segment midpoints.
 """
@@ -19,29 +19,18 @@ from collections.abc import Callable
 
 import numpy as np
 
-
-def wrap(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi]."""
-    return np.arctan2(np.sin(a), np.cos(a))
+from formulations import se2
 
 
 def cumulative_arclength(poses: np.ndarray) -> np.ndarray:
     """(N,) cumulative (x, y) path length from the start, m."""
-    return np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(poses[:, 0]), np.diff(poses[:, 1])))])
+    return se2.cumulative_arclength(poses[:, 0], poses[:, 1])
 
 
 def _interp_poses(param: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Poses at ``query`` values of a non-decreasing parameter ``param`` (N,), heading the short way."""
-    theta = np.unwrap(poses[:, 2])
-    out = np.stack(
-        [
-            np.interp(query, param, poses[:, 0]),
-            np.interp(query, param, poses[:, 1]),
-            wrap(np.interp(query, param, theta)),
-            np.interp(query, param, poses[:, 3]),
-        ],
-        axis=1,
-    )
+    """Poses at ``query`` values of a non-decreasing parameter ``param`` (N,), heading the short way;
+    the end poses exactly."""
+    out = se2.interp_poses(query, param, poses)
     out[0], out[-1] = poses[0], poses[-1]
     return out
 

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import wrap_angle
 
 
 def _line(n=11):

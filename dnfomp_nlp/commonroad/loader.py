@@ -77,6 +77,7 @@ from dnfomp_nlp.commonroad.shapes import (
 )
 from dnfomp_nlp.commonroad.vehicle import DEFAULT_VEHICLE_TYPE, ego_spec
 from dnfomp_nlp.scenario import EgoSpec, Scenario
+from formulations.se2 import wrap_angle
 
 MIN_DESIRED_SPEED = 1.0  # m/s; slower initial states are treated as standing
 DEFAULT_DESIRED_SPEED = 40.0 / 3.6  # m/s
@@ -132,7 +133,7 @@ def _select_problem(problems, planning_problem_id: int | None, path):
 
 # --------------------------------------------------------------------------- small helpers
 def _wrap(a: float) -> float:
-    return float((a + math.pi) % (2.0 * math.pi) - math.pi)
+    return float(wrap_angle(a))
 
 
 def _interval(value) -> tuple[float, float] | None:

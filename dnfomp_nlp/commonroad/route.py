@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dnfomp_nlp.commonroad.shapes import heading_along
+from formulations.se2 import cumulative_arclength, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,7 @@ def _entry_turn(network, lanelet_id: int, heading: float) -> float:
 
 
 def _angle_gap(a: float, b: float) -> float:
-    return abs((a - b + math.pi) % (2.0 * math.pi) - math.pi)
+    return abs(float(wrap_angle(a - b)))
 
 
 def start_lanelet(network, xy: np.ndarray, heading: float) -> int:
@@ -114,5 +115,5 @@ def lane_route(network, xy, heading: float, length: float) -> Route:
         raise ValueError(f"lanelet {ids[0]}: the start is at its very end and it has no successor to follow")
     keep = np.concatenate([[True], np.hypot(*np.diff(centre_line, axis=0).T) > 1e-9])
     centre_line = centre_line[keep]
-    arclength = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(centre_line, axis=0).T))])
+    arclength = cumulative_arclength(centre_line[:, 0], centre_line[:, 1])
     return Route(tuple(ids), centre_line, arclength)

@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from dnfomp_nlp.commonroad.vehicle import DEFAULT_VEHICLE_TYPE, VEHICLE_TYPES, vehicle_parameters
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import wrap_angle
 
 RK4_SUBSTEPS = 4  # RK4 steps per time step in the fit (the error is far below the checker's 0.02 m)
 LIMIT_MARGIN = 0.02  # relative margin kept inside each vehicle limit (the checker rounds to 4 decimals)
