@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compare.sim import FollowerConfig, VehicleParams
-from dnfomp_nlp.trajectory import Trajectory, wrap_angle
+from dnfomp_nlp.trajectory import Trajectory
+from formulations.se2 import wrap_angle
 
 #: the defaults of compare.sim (frozen, so one instance serves as every default)
 DEFAULT_VEHICLE = VehicleParams()
