@@ -788,7 +788,7 @@ def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs:
             ax.plot(tr.x, tr.y, color=_COLOURS[variant], lw=1.8, zorder=4,
                     label=f"{variant.replace('_', ' ')}: "
                           f"{'collision-free' if r['collision_free'] else 'COLLIDES'}, "
-                          f"{r['min_clearance_moving']:.1f} m")
+                          f"closest {r['min_clearance_moving']:.2f} m")
             poses = tr.at(times[times <= tr.t[-1]])
             for p, tone in zip(poses, shades, strict=False):
                 c = rectangle_corners(p[0:1], p[1:2], p[2:3], announced.ego.length, announced.ego.width)[0]
@@ -807,8 +807,9 @@ def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs:
                                          edgecolor="#d62728" if style == "--" else tone, ls=style, lw=1.4,
                                          alpha=0.5 if style == "-" else 1.0, zorder=6,
                                          label=f"car, {name}" if j == 0 else None))
-                    ax.annotate(f"{times[j]:.0f} s", p[:2], fontsize=7, color="#7f0000", zorder=9,
-                                xytext=(3, 3), textcoords="offset points")
+                    if j == 0 or np.hypot(*(p[:2] - poses[j - 1, :2])) > 2.0:  # a standing car: once
+                        ax.annotate(f"{times[j]:.0f} s", p[:2], fontsize=7, color="#7f0000", zorder=9,
+                                    xytext=(4, 0) if style == "-" else (4, 6), textcoords="offset points")
                     focus.append(p[:2])
         _zoom(ax, np.array(focus) if focus else None)
         ax.set_title(f"{announced.name}, '{kind}' (seed {shown['seed']}): {_deviation_text(dev)}\n"
@@ -925,9 +926,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog=PROG, description="Closed-loop replanning while the moving car deviates from its "
                                        "announced schedule; records, a table and a figure.")
-    p.add_argument("--scenario", required=True,
+    p.add_argument("--scenario", default=None,
                    help=f"{', '.join(SCENARIOS)}, 'all' (every built-in), or a scenario .json / CommonRoad "
-                        ".xml path")
+                        ".xml path (required unless --replot)")
+    p.add_argument("--replot", type=Path, default=None, metavar="REPLAN_JSON",
+                   help="only redraw replan.md and replan.png beside an earlier run's replan.json")
     p.add_argument("--deviation", default=",".join(DEFAULT_DEVIATIONS),
                    help=f"comma list of {', '.join(DEVIATIONS)} (default {','.join(DEFAULT_DEVIATIONS)}: "
                         "separate runs)")
@@ -1074,9 +1077,34 @@ def run_scenario(label: str, scenario: Scenario, cli: Cli, log=_say) -> dict[str
     return doc
 
 
+def replot(path: Path) -> tuple[Path, Path]:
+    """Redraw the table and the figure of an earlier run from its ``replan.json``; ValueError when the
+    file is not one."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        scenario = Scenario.from_dict(doc["scenario"])
+        cases, recs, label = doc["cases"], doc["records"], doc["label"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ValueError(f"--replot {path}: not a compare.replan record ({reason})") from None
+    folder = Path(path).parent
+    md = records.write_text(folder / "replan.md", f"# {PROG}: {label}\n\n" + table(recs))
+    png = plot_case_figure(scenario, cases, recs, folder / "replan.png", seed=doc["seeds"][0])
+    return md, png
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.replot is not None:
+        try:
+            md, png = replot(args.replot)
+        except ValueError as err:
+            parser.error(str(err).splitlines()[0])
+        print(f"{md}, {png}")
+        return 0
+    if args.scenario is None:
+        parser.error("--scenario is required (or --replot REPLAN_JSON)")
     try:
         cli = resolve(args)
     except (ValueError, TypeError, OSError) as err:
