@@ -230,3 +230,38 @@ def test_bad_input_is_one_line_and_exit_2(args, message, capsys):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and message in err
+
+
+@pytest.mark.slow
+def test_latency_mode_switches_plans_only_after_the_planner_has_thought():
+    """--latency: the car drives on with its plan for each replan's measured wall time, and the next
+    replan starts when this one is done (at most at the replanning rate)."""
+    from compare.replan import LoopSettings, closed_loop, make_truth
+    from compare.vehicle import KinematicCar
+    from dnfomp_nlp.planner import Planner
+
+    scenario = small_crossing()
+    planner = Planner(scenario, "ipopt", seed=0, n_poses=30)
+    first = planner.plan().trajectory
+    truths = make_truth(scenario, Deviation("late", 0, 4.0, delay=1.0), t_end=40.0)
+    result = closed_loop(scenario, first, truths, KinematicCar(), LoopSettings(latency=True), planner)
+    reps = result.replans
+    assert len(reps) >= 5
+    for a, b in zip(reps, reps[1:], strict=False):
+        wait = math.ceil(a["wall_s"] / 0.01 - 1e-9) * 0.01 if a["wall_s"] is not None else 0.0
+        assert b["t"] >= a["t"] + max(0.1, wait) - 1e-6
+    switched = [t for t, _ in result.plans[1:]]
+    accepted = [r for r in reps if r["decision"] in ("new", "new_unsolved", "brake")]
+    assert len(switched) == len(accepted)
+    for t, r in zip(switched, accepted, strict=True):
+        assert t == pytest.approx(r["t"] + math.ceil(r["wall_s"] / 0.01 - 1e-9) * 0.01, abs=1e-6)
+    # at each switch the car has driven on from where the plan starts, and the plan (on the scenario's
+    # clock) is where the car is now
+    log_t = np.asarray(result.log.t)
+    moved = []
+    for t, plan in result.plans[1:]:
+        k = int(np.argmin(np.abs(log_t - t)))
+        car = np.array([result.log.x[k], result.log.y[k]])
+        moved.append(float(np.hypot(*(car - plan.poses[0, :2]))))
+        assert np.hypot(*(car - plan.at(np.array([t]))[0, :2])) < 0.5
+    assert max(moved) > 0.3
