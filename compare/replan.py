@@ -630,11 +630,13 @@ class RunSettings:
 
 
 def _new_car(s: RunSettings, announced: Scenario):
-    """The simulated car for ``announced``'s ego: its wheelbase (centre at mid-wheelbase) and, for the
+    """The simulated car for ``announced``'s ego: its wheelbase, its rear axle (``ego.rear_axle`` behind
+    the footprint's centre; 0, the paper's model, puts the centre at mid-wheelbase) and, for the
     single-track model, its CommonRoad vehicle type (default 2, BMW 320i)."""
-    vt = announced.ego.vehicle_type if announced.ego.vehicle_type in (1, 2, 3) else 2
-    wheelbase = announced.ego.wheelbase
-    vehicle = VehicleParams(wheelbase=wheelbase, rear_axle_to_centre=0.5 * wheelbase)
+    ego = announced.ego
+    vt = ego.vehicle_type if ego.vehicle_type in (1, 2, 3) else 2
+    rear = ego.rear_axle if ego.rear_axle > 0 else 0.5 * ego.wheelbase
+    vehicle = VehicleParams(wheelbase=ego.wheelbase, rear_axle_to_centre=rear)
     return make_car(s.vehicle, vehicle, vt), vehicle
 
 

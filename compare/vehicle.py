@@ -144,11 +144,12 @@ class SingleTrackCar:
 
     State (CommonRoad's order): centre-of-mass position sx, sy (m), steering angle delta (rad), speed
     v (m/s), yaw psi (rad), yaw rate (rad/s), slip angle at the centre of mass beta (rad). The
-    footprint's centre is at mid-wheelbase (as for the bicycle), ``b - wheelbase / 2`` behind the
-    centre of mass. Integrated with RK4, in as many sub-steps as keep the tyre dynamics (fastest
-    eigenvalue about ``|p_ky1| g / v``) stable. Inputs: the steering rate within the car's own steering
-    limits, the longitudinal acceleration = delivered force minus road load (the actuator lag and
-    road load of :class:`compare.sim.VehicleParams`; throttle and brake caps by the driver).
+    footprint's centre is ``vehicle.rear_axle_to_centre`` ahead of the rear axle (as for the bicycle),
+    so ``b - rear_axle_to_centre`` behind the centre of mass. Integrated with RK4, in as many
+    sub-steps as keep the tyre dynamics (fastest eigenvalue about ``|p_ky1| g / v``) stable. Inputs:
+    the steering rate within the car's own steering limits, the longitudinal acceleration = delivered
+    force minus road load (the actuator lag and road load of :class:`compare.sim.VehicleParams`;
+    throttle and brake caps by the driver).
     """
 
     name = "st"
@@ -167,9 +168,14 @@ class SingleTrackCar:
         self.x = np.zeros(7)
         self.accel = 0.0
 
+    @property
+    def _cog_ahead(self) -> float:
+        """How far the centre of mass sits ahead of the footprint's centre, m."""
+        return float(self.p.b - self.vehicle.rear_axle_to_centre)
+
     def reset(self, x: float, y: float, theta: float, v: float) -> None:
         """Centre of the footprint at (x, y, theta), speed v, no yaw rate or slip."""
-        off = self.p.b - 0.5 * self.wheelbase
+        off = self._cog_ahead
         self.x = np.array([x + off * math.cos(theta), y + off * math.sin(theta), 0.0, max(float(v), 0.0),
                            theta, 0.0, 0.0])
         self.act.delta, self.act.u, self.accel = 0.0, 0.0, 0.0
@@ -184,7 +190,7 @@ class SingleTrackCar:
 
     @property
     def pose(self) -> tuple[float, float, float]:
-        off = self.p.b - 0.5 * self.wheelbase
+        off = self._cog_ahead
         sx, sy, psi = self.x[0], self.x[1], self.x[4]
         return float(sx - off * math.cos(psi)), float(sy - off * math.sin(psi)), float(wrap_angle(psi))
 
@@ -362,7 +368,7 @@ def _speeds_by_place(s: float, s_see: float, s_mid: np.ndarray, v_mid: np.ndarra
 
 def rear_offset(car) -> float:
     """How far the car's pure-pursuit reference (rear axle) sits behind its footprint centre, m."""
-    return car.wheelbase * 0.5 if isinstance(car, SingleTrackCar) else car.vehicle.rear_axle_to_centre
+    return float(car.vehicle.rear_axle_to_centre)
 
 
 # ---------------------------------------------------------------------------------------- records
