@@ -6,9 +6,10 @@
 
 The world: the scenario as announced (every moving car's schedule), and the truth, in which one car
 (the one that passes closest to the ego's first plan) deviates from its schedule: ``brake`` (it
-brakes hard at 6 m/s^2 at a time drawn from the seed 0.5-3 s before its closest approach, stops
-(even seeds) or slows to 25-50 % of its speed (odd seeds), holds that for 2-4 s, then speeds up at
-2 m/s^2 to its announced speed) or ``late`` (its whole schedule 1 s later). ``none`` keeps the
+brakes hard at 6 m/s^2 at a time drawn from the seed 0.5-3 s before it reaches the point of its route
+nearest to the ego's path, stops (even seeds) or slows to 25-50 % of its speed (odd seeds), holds
+that for 2-4 s, then speeds up at 2 m/s^2 to its announced speed) or ``late`` (its whole schedule
+1 s later). ``none`` keeps the
 schedule. The ego never learns the future of the truth, only the present.
 
 Three variants per (scenario, seed, deviation), each driven by the same simulated car
@@ -174,7 +175,8 @@ class Deviation:
     """How the true car departs from its announced schedule.
 
     kind: "brake", "late" or "none". obstacle: index of the deviating moving obstacle. t_conflict (s):
-    when the ego's first plan passes closest to it (as announced). delay (s, "late"). brake_time (s),
+    "brake": when the car is announced at the point of its route nearest to the ego's path; else when
+    the ego's first plan passes closest to it (as announced). delay (s, "late"). brake_time (s),
     decel (m/s^2), low_speed (m/s; 0 = it stops), hold (s at the low speed), resume_accel (m/s^2),
     "brake" only.
     """
@@ -212,9 +214,24 @@ def closest_approach_to(plan: Trajectory, obstacles: Sequence[MovingObstacle]) -
     return out
 
 
+def conflict_time(plan: Trajectory, obs: MovingObstacle) -> float:
+    """When (s, on the announced schedule) the car is nearest to the ego's path, in space only: where
+    its route crosses or touches the path of ``plan`` (the earliest such time within 0.5 m)."""
+    t = np.arange(max(float(obs.t[0]), 0.0), float(obs.t[-1]) + 1e-9, 0.05)
+    if t.size == 0:
+        return float(obs.t[0])
+    car = obs.pose_at(t)[:, :2]
+    path = plan.densified(max_ds=0.5, max_dt=1e9).poses[:, :2]
+    d = np.sqrt(((car[:, None, :] - path[None, :, :]) ** 2).sum(axis=2).min(axis=1))
+    d[~obs.exists_at(t)] = math.inf
+    return float(t[int(np.argmax(d <= d.min() + 0.5))])
+
+
 def make_deviation(kind: str, announced: Scenario, first_plan: Trajectory, seed: int) -> Deviation:
     """The deviation of ``kind`` for this scenario and seed (see the module docstring); the car is
-    the moving obstacle nearest to ``first_plan``. ``none`` when no obstacle moves."""
+    the moving obstacle nearest to ``first_plan`` at the same times. ``none`` when no obstacle moves.
+    ``brake``: 0.5-3 s (drawn from the seed) before the car reaches the point of its route nearest to
+    the ego's path (:func:`conflict_time`): from 6 m/s that stops it 0-15 m before that point."""
     index, t_c = closest_approach_to(first_plan, announced.moving_obstacles)
     if kind == "none" or index < 0:
         return Deviation("none", max(index, 0), t_c)
@@ -222,11 +239,13 @@ def make_deviation(kind: str, announced: Scenario, first_plan: Trajectory, seed:
         return Deviation("late", index, t_c, delay=LATE_S)
     rng = np.random.default_rng([int(seed), 14])
     lead, hold = rng.uniform(0.5, 3.0), rng.uniform(2.0, 4.0)
-    route = Route.of(announced.moving_obstacles[index])
-    t_b = max(t_c - lead, 0.5)
+    obs = announced.moving_obstacles[index]
+    route = Route.of(obs)
+    t_cross = conflict_time(first_plan, obs)
+    t_b = max(t_cross - lead, 0.5)
     v_b = float(route.scheduled_speed([t_b])[0])
     low = 0.0 if seed % 2 == 0 else float(rng.uniform(0.25, 0.5)) * v_b
-    return Deviation("brake", index, t_c, brake_time=t_b, low_speed=low, hold=hold)
+    return Deviation("brake", index, t_cross, brake_time=t_b, low_speed=low, hold=hold)
 
 
 def true_progress(route: Route, dev: Deviation, t_end: float, dt: float = 0.01) -> tuple[np.ndarray, ...]:

@@ -71,6 +71,24 @@ def test_a_braking_car_stops_holds_and_comes_back_to_its_speed():
     assert v[np.searchsorted(t, 15.0)] == pytest.approx(6.0)
 
 
+def test_the_car_brakes_before_the_point_where_its_route_crosses_the_ego_path():
+    from compare.replan import conflict_time, make_deviation
+
+    # the ego drives east along y = 0 for 10 s; the car drives north along x = 50, at y = 0 at t = 7 s
+    t = np.linspace(0.0, 10.0, 41)
+    plan = Trajectory(10.0 * t, np.zeros_like(t), np.zeros_like(t), t)
+    car = timed_obstacle(np.array([[50.0, -60.0], [50.0, 60.0]]), speed=6.0, s_ref=60.0, t_ref=7.0)
+    assert conflict_time(plan, car) == pytest.approx(7.0, abs=0.1)
+    scenario = small_crossing().with_moving_obstacles([car])
+    for seed in range(4):
+        dev = make_deviation("brake", scenario, plan, seed)
+        assert dev.t_conflict == pytest.approx(conflict_time(plan, car))
+        assert 0.5 - 1e-9 <= dev.t_conflict - dev.brake_time <= 3.0
+        assert (dev.low_speed == 0.0) == (seed % 2 == 0) and dev.low_speed <= 3.0
+        assert 2.0 <= dev.hold <= 4.0
+    assert make_deviation("late", scenario, plan, 0).delay == 1.0
+
+
 def test_the_prediction_is_the_schedule_until_the_car_leaves_it():
     ann = corner_car()
     scenario = small_crossing().with_moving_obstacles([ann])
