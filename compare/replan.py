@@ -772,9 +772,10 @@ _COLOURS = {"closed_loop": "#1f77b4", "open_loop": "#ff7f0e", "paper_replan": "#
 
 def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs: Sequence[dict[str, Any]],
                      path: Path, seed: int | None = None) -> Path:
-    """Per deviation one row: the driven paths of the variants near the conflict (one seed) with the
-    car's true and announced rectangles and the ego's at three times; the distance to the car over
-    time (every seed, the shown one bold); the closed loop's replan times (every seed)."""
+    """Per deviation one row: the driven paths of the variants near the conflict (``seed``, or by
+    default the first seed where the variants' verdicts differ) with the car's true and announced
+    rectangles and the ego's at three times; the distance to the car over time (every seed, the
+    shown one bold); the closed loop's replan times (every seed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -791,7 +792,7 @@ def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs:
                              gridspec_kw={"width_ratios": [1.25, 1.0, 0.8]})
     for row, kind in zip(axes, kinds, strict=True):
         kind_cases = [c for c in cases if c["deviation"]["kind"] == kind]
-        shown = next((c for c in kind_cases if seed is None or c["seed"] == seed), kind_cases[0])
+        shown = next((c for c in kind_cases if c["seed"] == seed), None) or _telling_case(kind_cases, recs)
         truth = _case_truth(announced, shown)
         runs = {r["variant"]: r for r in recs if r["deviation"] == kind and r["seed"] == shown["seed"]}
         ax = row[0]
@@ -891,6 +892,20 @@ def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs:
     finally:
         plt.close(fig)
     return Path(path)
+
+
+def _telling_case(cases: Sequence[dict[str, Any]], recs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The case to draw: the first seed where the closed loop's verdict differs from another
+    variant's (else where any variant collides, else the first seed)."""
+    def verdicts(case):
+        return {r["variant"]: r["collision_free"] for r in recs
+                if r["deviation"] == case["deviation"]["kind"] and r["seed"] == case["seed"]}
+
+    for case in cases:
+        v = verdicts(case)
+        if "closed_loop" in v and any(ok != v["closed_loop"] for ok in v.values()):
+            return case
+    return next((c for c in cases if not all(verdicts(c).values())), cases[0])
 
 
 def _case_truth(announced: Scenario, case: dict[str, Any]) -> Scenario:
@@ -1094,7 +1109,7 @@ def run_scenario(label: str, scenario: Scenario, cli: Cli, log=_say) -> dict[str
                           "versions": records.package_versions(), "python": sys.version.split()[0]}}
     records.write_json(folder / "replan.json", doc)
     records.write_text(folder / "replan.md", f"# {PROG}: {label}\n\n" + table(recs))
-    plot_case_figure(scenario, cases, recs, folder / "replan.png", seed=cli.seeds[0])
+    plot_case_figure(scenario, cases, recs, folder / "replan.png")
     return doc
 
 
@@ -1110,7 +1125,7 @@ def replot(path: Path) -> tuple[Path, Path]:
         raise ValueError(f"--replot {path}: not a compare.replan record ({reason})") from None
     folder = Path(path).parent
     md = records.write_text(folder / "replan.md", f"# {PROG}: {label}\n\n" + table(recs))
-    png = plot_case_figure(scenario, cases, recs, folder / "replan.png", seed=doc["seeds"][0])
+    png = plot_case_figure(scenario, cases, recs, folder / "replan.png")
     return md, png
 
 
