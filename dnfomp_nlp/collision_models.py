@@ -160,6 +160,9 @@ class FactoredField(CollisionModel):
         self.map_field = cached.model
         self.map_report = dict(cached.meta) if cached.meta else {}
         self.map_loaded = bool(cached.loaded)
+        map_config = self.map_report.get("config", {})
+        # m per logit unit of a distance-like map field (0: a classifier, no margin knob)
+        self.map_tau = float(map_config.get("tau", 0.0)) if map_config.get("loss") == "distance" else 0.0
         elapsed = time.perf_counter() - t0
         if self.map_loaded:
             self.seconds += elapsed
@@ -175,6 +178,7 @@ class FactoredField(CollisionModel):
         self.scenario = scenario
         self.slots = factored.select_obstacles(scenario, route, self.fc)
         self.growth = {i: 0.0 for i in self.slots}  # m added to each side of an obstacle that was hit
+        self.map_growth = 0.0  # m of extra margin to the static map after a static collision
 
     def params(self) -> np.ndarray:
         obstacles = []
@@ -184,7 +188,8 @@ class FactoredField(CollisionModel):
             obstacles.append(
                 dataclasses.replace(ob, length=ob.length + 2 * g, width=ob.width + 2 * g) if g else ob
             )
-        return factored.slot_params(obstacles, self.n_slots, self.grid)
+        offset = self.map_growth / self.map_tau if self.map_tau else 0.0
+        return np.concatenate([[offset], factored.slot_params(obstacles, self.n_slots, self.grid)])
 
     @property
     def field(self):
@@ -210,10 +215,18 @@ class FactoredField(CollisionModel):
         return nlp.with_field_params(self.params())
 
     def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
-        """A plan that hit obstacle i: grow obstacle i by 0.25 m per side (at most 1 m) and solve again."""
+        """A plan that hit obstacle i: grow obstacle i by 0.25 m per side (at most 1 m) and solve again.
+
+        A plan that hit the static map: with a distance-like map field (logit about -sd / tau), raise
+        its logits by 0.25 m / tau (at most 1 m), a margin of about 0.25 m more; a classifier map field
+        has no such knob (False: the collision is reported as it is).
+        """
         what = (report.first_collision or {}).get("what", "")
         if not what.startswith("moving:"):
-            return False  # the map field is fixed; a static collision is reported as it is
+            if not self.map_tau or self.map_growth >= 1.0:
+                return False
+            self.map_growth += 0.25
+            return True
         i = int(what.split(":")[1])
         if i not in self.growth or self.growth[i] >= 1.0:
             return False

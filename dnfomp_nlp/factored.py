@@ -32,13 +32,18 @@ from dnfomp_nlp.geometry import collision_mask, static_key
 
 #: parameters per obstacle slot after its sampled poses: length, width (m), existence start, end (s)
 _SLOT_TAIL = 4
+#: field parameters before the slots: the map field's logit offset
+_HEAD = 1
 _FAR = 1e9  # s: "always" for an existence interval
 
 
 def _map_train_config():
     from field.map_field import MapTrainConfig
 
-    return MapTrainConfig()
+    # a distance-like map field (logit about -sd / 0.25 m, clipped to [-8, 12]): a classifier's steep,
+    # flat logits left IPOPT without a gradient out of a collision (crossing: 200 iterations and
+    # more rounds with the BCE fields, one round of 30-50 with these)
+    return MapTrainConfig(loss="distance")
 
 
 @dataclass(frozen=True)
@@ -55,7 +60,10 @@ class FactoredConfig:
     (``field.cache``); False trains afresh every time (``--no-cache``). map: the map field's training.
     pair_path: a pair field saved by ``field.pair.save_pair_field`` (None: the shipped one).
     softplus_beta: beta of the collision penalty ``softplus_beta(F)`` with these fields (None: the
-    method's ``weights.softplus_beta``, which the per-plan field uses).
+    method's ``weights.softplus_beta``, 10, which the per-plan field uses). Both fields' logits are
+    about -sd / 0.25 m, so beta 1 spreads the penalty over about 0.25 m of clearance, where beta 10
+    (a 2.5 cm boundary layer) took more iterations: crossing 69 in 3 rounds against 31 in one
+    (scripts/bench_factored.py).
     """
 
     max_obstacles: int = 8
@@ -67,7 +75,7 @@ class FactoredConfig:
     use_cache: bool = True
     map: Any = field(default_factory=_map_train_config)
     pair_path: str | None = None
-    softplus_beta: float | None = None
+    softplus_beta: float | None = 1.0
 
     def __post_init__(self) -> None:
         if isinstance(self.max_obstacles, bool) or self.max_obstacles < 1:
@@ -283,23 +291,25 @@ def field_function(
     ego_size: tuple[float, float],
     config: FactoredConfig,
 ) -> ca.Function:
-    """``(P 4 x k, q) -> logits 1 x k (1 + n_slots)``: the map field at the poses, then the pair field of
-    every slot at the poses' times (obstacle clock), gated by each obstacle's existence.
+    """``(P 4 x k, q) -> logits 1 x k (1 + n_slots)``: the map field at the poses plus an offset, then
+    the pair field of every slot at the poses' times (obstacle clock), gated by each obstacle's
+    existence.
 
     map_fn: 3 x k -> 1 x k; pair_fn: 7 x (k n_slots) -> 1 x (k n_slots) (None when n_slots = 0);
-    q: :func:`slot_params` of the slots. ego_size: (length, width) m the pair field sees (grown by the
-    safety margin).
+    q: the map offset (logit units; with a distance-like map field, ``g / tau`` grows the footprint's
+    margin to the static map by about g m), then :func:`slot_params` of the slots. ego_size: (length,
+    width) m the pair field sees (grown by the safety margin).
     """
     n_grid = grid.size
     per_slot = 3 * n_grid + _SLOT_TAIL
-    pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", per_slot * n_slots)
-    logits = [map_fn(pts[0:3, :])]
+    pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", _HEAD + per_slot * n_slots)
+    logits = [map_fn(pts[0:3, :]) + q[0]]
     if n_slots:
         spline = ca.interpolant("obstacle", "linear", [grid], 3).map(k)
         t = ca.fmin(ca.fmax(pts[3, :], float(grid[0])), float(grid[-1]))
         rel, gates = [], []
         for m in range(n_slots):
-            base = m * per_slot
+            base = _HEAD + m * per_slot
             values = q[base : base + 3 * n_grid]
             size = q[base + 3 * n_grid : base + 3 * n_grid + 2]
             t0, t1 = q[base + 3 * n_grid + 2], q[base + 3 * n_grid + 3]

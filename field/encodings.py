@@ -222,6 +222,12 @@ class PairEncoding(_OpsEncoding):
             the smoothed support overestimates the exact one by at most ``delta * length / 2`` (at
             perpendicular or parallel headings), its curvature in dtheta there is about
             ``length / (2 delta)``.
+        max_gap: (with ``gaps``) add the smooth maximum of the four gaps, in m, saturated as
+            ``R tanh(m / R)`` with R = ``max_gap_saturation``: when the rectangles overlap the
+            exact maximum gap is the signed distance (minus the penetration depth), when apart a
+            lower bound of it, so a distance-like field has its target nearly as a feature. The
+            smooth maximum of two is ``(a + b + sqrt((a - b)^2 + mu^2)) / 2``, mu =
+            ``max_gap_smoothing`` m (it exceeds the maximum by at most mu / 2 per pair).
     """
 
     kind = "pair"
@@ -240,6 +246,9 @@ class PairEncoding(_OpsEncoding):
         gaps: bool = True,
         support_smoothing: float = 0.05,
         gap_scale: float = 0.5,
+        max_gap: bool = False,
+        max_gap_smoothing: float = 0.05,
+        max_gap_saturation: float = 4.0,
     ):
         super().__init__()
         self.ranges = {
@@ -254,6 +263,8 @@ class PairEncoding(_OpsEncoding):
             ("scale", scale),
             ("support_smoothing", support_smoothing),
             ("gap_scale", gap_scale),
+            ("max_gap_smoothing", max_gap_smoothing),
+            ("max_gap_saturation", max_gap_saturation),
         ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"PairEncoding {name} must be > 0, got {v}")
@@ -262,10 +273,14 @@ class PairEncoding(_OpsEncoding):
         self.eps, self.saturation, self.scale = float(eps), float(saturation), float(scale)
         self.harmonics, self.gaps = int(harmonics), bool(gaps)
         self.support_smoothing, self.gap_scale = float(support_smoothing), float(gap_scale)
+        if max_gap and not gaps:
+            raise ValueError("PairEncoding max_gap needs gaps=True")
+        self.max_gap = bool(max_gap)
+        self.max_gap_smoothing, self.max_gap_saturation = float(max_gap_smoothing), float(max_gap_saturation)
 
     @property
     def n_features(self) -> int:
-        return 4 + 2 * self.harmonics + 4 + (4 if self.gaps else 0)
+        return 4 + 2 * self.harmonics + 4 + (4 if self.gaps else 0) + (1 if self.max_gap else 0)
 
     @property
     def config(self):
@@ -278,6 +293,9 @@ class PairEncoding(_OpsEncoding):
             "gaps": self.gaps,
             "support_smoothing": self.support_smoothing,
             "gap_scale": self.gap_scale,
+            "max_gap": self.max_gap,
+            "max_gap_smoothing": self.max_gap_smoothing,
+            "max_gap_saturation": self.max_gap_saturation,
         }
 
     def input_box(self):
@@ -323,6 +341,14 @@ class PairEncoding(_OpsEncoding):
             # tanh(g / gap_scale) keeps the order of the gaps, so the sign of their maximum (the
             # exact answer up to the smoothing) is unchanged, and is steep where it matters
             parts += [ops.tanh(g * (1 / self.gap_scale)) for g in gaps]
+            if self.max_gap:
+                mu2, big = self.max_gap_smoothing**2, self.max_gap_saturation
+
+                def smax(a, b):
+                    return (a + b + ops.sqrt((a - b) * (a - b) + mu2)) * 0.5
+
+                m = smax(smax(gaps[0], gaps[1]), smax(gaps[2], gaps[3]))
+                parts.append(ops.tanh(m * (1 / big)) * big)
         return ops.cat(parts)
 
 

@@ -32,20 +32,36 @@ def signed_by_label(sd, label) -> np.ndarray:
     return np.where(label, np.minimum(sd, 0.0), np.maximum(sd, 0.0))
 
 
+CLS_LOSSES = ("bce", "hinge")
+
+
 def field_loss(
     logits: torch.Tensor,
     label: torch.Tensor,
     target: torch.Tensor | None,
     pos_weight: torch.Tensor,
     cls_weight: float,
+    cls_loss: str = "bce",
+    cls_margin: float = 0.25,
 ) -> torch.Tensor:
     """BCE of ``logits`` against ``label`` (0 / 1, or soft) when ``target`` is None; else the Huber loss
-    (threshold 1 logit unit) of ``logits - target`` plus ``cls_weight`` times that BCE."""
-    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, label, pos_weight=pos_weight)
+    (threshold 1 logit unit) of ``logits - target`` plus ``cls_weight`` times a classification share:
+    ``"bce"``, that BCE (it keeps pushing correct logits away from 0, so the logit steepens at the
+    boundary as training goes on), or ``"hinge"``, the squared hinge ``relu(cls_margin - s F)^2``
+    (s = +1 colliding, -1 free, weighted like the BCE), which acts only on logits on the wrong side or
+    within ``cls_margin`` of 0."""
     if target is None:
-        return bce
+        return torch.nn.functional.binary_cross_entropy_with_logits(logits, label, pos_weight=pos_weight)
     reg = torch.nn.functional.smooth_l1_loss(logits, target, beta=1.0)
-    return reg + cls_weight * bce if cls_weight > 0 else reg
+    if cls_weight <= 0:
+        return reg
+    if cls_loss == "hinge":
+        y = (label > 0.5).to(logits.dtype)
+        sign, w = 2 * y - 1, 1 + (pos_weight - 1) * y
+        cls = (w * torch.relu(cls_margin - sign * logits) ** 2).mean()
+    else:
+        cls = torch.nn.functional.binary_cross_entropy_with_logits(logits, label, pos_weight=pos_weight)
+    return reg + cls_weight * cls
 
 
 PROFILE_BINS = (-2.0, -1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0, 4.0)  # m, signed distance

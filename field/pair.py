@@ -29,7 +29,7 @@ import torch
 
 from field import rectangles
 from field.encodings import PairEncoding
-from field.losses import FIELD_LOSSES, distance_target, field_loss, profile, xy_slopes
+from field.losses import CLS_LOSSES, FIELD_LOSSES, distance_target, field_loss, profile, xy_slopes
 from field.network import FieldNetwork, load_network, save_network
 
 PAIR_INPUTS = PairEncoding.input_names
@@ -132,6 +132,8 @@ class PairTrainConfig:
             ``cls_weight`` times the BCE, so that the logit is distance-like (slope 1 / tau per m
             across the contact boundary, growing with the penetration depth) with the same zero
             level set. tau (m per logit unit), clip_free, clip_inside (logit units): see above.
+            cls_loss, cls_margin: the classification share, "bce" or "hinge" (a squared hinge with
+            that margin in logit units, :func:`field.losses.field_loss`).
         label_temperature: with loss "bce": 0 trains on hard labels; t > 0 on the soft label
             sigmoid(-sd / t) of the exact signed distance sd, so that near the boundary the logit
             approaches -sd / t.
@@ -140,7 +142,7 @@ class PairTrainConfig:
         seed: seed of the sampling and of the held-out sets' generator (seed + 1).
     """
 
-    steps: int = 6000
+    steps: int = 12000
     batch: int = 4096
     lr: float = 3e-3
     lr_final: float = 5e-5
@@ -152,11 +154,13 @@ class PairTrainConfig:
     hard_fraction: float = 0.1
     hard_capacity: int = 20000
     hard_jitter: float = 0.02
-    loss: str = "bce"
+    loss: str = "distance"
     tau: float = 0.25
     clip_free: float = 8.0
     clip_inside: float = 40.0
-    cls_weight: float = 0.1
+    cls_weight: float = 4.0
+    cls_loss: str = "hinge"
+    cls_margin: float = 0.25
     label_temperature: float = 0.0
     pos_weight: float = 1.0
     n_heldout: int = 100_000
@@ -178,6 +182,10 @@ class PairTrainConfig:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PairTrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.cls_loss not in CLS_LOSSES:
+            raise ValueError(f"PairTrainConfig.cls_loss must be one of {CLS_LOSSES}, got {self.cls_loss!r}")
+        if not self.cls_margin >= 0:
+            raise ValueError(f"PairTrainConfig.cls_margin must be >= 0, got {self.cls_margin}")
         if self.loss not in PAIR_LOSSES:
             raise ValueError(f"PairTrainConfig.loss must be one of {PAIR_LOSSES}, got {self.loss!r}")
         for name in ("uniform_margin", "hard_jitter", "label_temperature", "cls_weight"):
@@ -305,6 +313,8 @@ def train_pair_field(
             None if reg is None else torch.from_numpy(reg).float(),
             pos_weight,
             cfg.cls_weight,
+            cfg.cls_loss,
+            cfg.cls_margin,
         )
         opt.zero_grad(set_to_none=True)
         loss.backward()

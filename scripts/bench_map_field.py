@@ -1,7 +1,8 @@
 """Train the map field on built-in, random and CommonRoad maps; report accuracy and times.
 
     python scripts/bench_map_field.py [--maps crossing,downtown,overpass,random_city:0,...]
-        [--encodings grid,fourier] [--steps 2000] [--margin 0.0] [--timing] [--json out.json]
+        [--encodings grid,fourier] [--steps 2000] [--margin 0.0] [--loss distance|bce] [--timing]
+        [--json out.json]
 
 Map names: a key of ``dnfomp_nlp.scenarios.SCENARIOS``, ``random_city:<seed>``, or
 ``commonroad:<file stem>`` (a file of /work/shared/scenarios/commonroad; skipped when that folder
@@ -10,7 +11,10 @@ moving obstacles, for the scenario's ego grown by ``--margin`` m on every side. 
 encoding: one-off training time (wall and this process's CPU, of which labelling), held-out
 accuracy and false-negative rate overall, within 1 m of the boundary, and (boundary set) beyond
 0.1 m of it; with ``--timing`` the fast export's CPU ms for k = 200 and 1000 poses; and the time
-to load the field back from the cache. Single-threaded.
+to load the field back from the cache. ``--loss distance`` (the factored model's default) regresses
+the logit onto the clipped footprint distance (``dnfomp_nlp.factored.FootprintDistance``, signed by
+the labels) and also reports the logit's profile across the boundary (slope per m, distance error).
+Single-threaded.
 """
 
 from __future__ import annotations
@@ -78,7 +82,10 @@ def _fmt(r: dict) -> str:
     return f"{r['accuracy']:.4f} / {r['fnr']:.4f} (n={r['n']})"
 
 
-def bench_map(name: str, encoding: str, steps: int, margin: float, timing: bool, cache_dir: Path) -> dict:
+def bench_map(
+    name: str, encoding: str, steps: int, margin: float, timing: bool, cache_dir: Path, loss: str = "bce"
+) -> dict:
+    from dnfomp_nlp.factored import FootprintDistance
     from dnfomp_nlp.geometry import label_function, static_key
 
     scenario, why = load_map(name)
@@ -87,11 +94,17 @@ def bench_map(name: str, encoding: str, steps: int, margin: float, timing: bool,
     sc = grown(scenario, margin)
     labels = label_function(sc, include_moving=False)
     cfg = MapTrainConfig(
-        encoding=encoding, steps=steps, **({"hidden": (128, 128, 128)} if encoding == "fourier" else {})
+        encoding=encoding,
+        steps=steps,
+        loss=loss,
+        **({"hidden": (128, 128, 128)} if encoding == "fourier" else {}),
     )
+    target = None
+    if loss == "distance":
+        target = FootprintDistance(sc, max(cfg.clip_free, cfg.clip_inside) * cfg.tau + 0.5)
     key = cache_key(static_key(sc), sc.ego.length, sc.ego.width, margin)
-    trained = load_or_train_map_field(labels, sc.bounds, key, cfg, cache_dir=cache_dir)
-    loaded = load_or_train_map_field(labels, sc.bounds, key, cfg, cache_dir=cache_dir)
+    trained = load_or_train_map_field(labels, sc.bounds, key, cfg, cache_dir=cache_dir, target_fn=target)
+    loaded = load_or_train_map_field(labels, sc.bounds, key, cfg, cache_dir=cache_dir, target_fn=target)
     rep = trained.meta
     acc = rep["accuracy"]
     row = {
@@ -108,6 +121,9 @@ def bench_map(name: str, encoding: str, steps: int, margin: float, timing: bool,
         "label_seconds": rep["label_seconds"],
         "theta_period": rep["theta_period"],
         "accuracy": acc,
+        "loss": loss,
+        "target_seconds": rep.get("target_seconds", 0.0),
+        "logit_profile": rep.get("logit_profile"),
         "cache_load_seconds": loaded.seconds,
         "cache_loaded": loaded.loaded,
         "weights_bytes": trained.path.stat().st_size,
@@ -126,6 +142,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=MapTrainConfig.steps)
     ap.add_argument("--margin", type=float, default=0.0, help="safety margin, m, on every side of the ego")
     ap.add_argument("--timing", action="store_true", help="also time the fast export (k = 200, 1000)")
+    ap.add_argument("--loss", default="bce", choices=("bce", "distance"), help="MapTrainConfig.loss")
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -133,7 +150,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.maps.split(","):
             for encoding in args.encodings.split(","):
-                row = bench_map(name, encoding, args.steps, args.margin, args.timing, Path(tmp))
+                row = bench_map(name, encoding, args.steps, args.margin, args.timing, Path(tmp), args.loss)
                 rows.append(row)
                 if "skipped" in row:
                     print(f"{name:32s} {encoding:8s} skipped: {row['skipped'][:100]}", flush=True)
@@ -147,6 +164,14 @@ def main(argv=None) -> int:
                     f"{_fmt(a['boundary_set_beyond_fine'])}  cache load "
                     f"{1e3 * row['cache_load_seconds']:.0f} ms"
                 )
+                prof = row.get("logit_profile")
+                if prof:
+                    near = [b for b in prof["bands"] if max(abs(v) for v in b["sd_m"]) <= 0.25]
+                    line += "  slope |sd|<0.25 m median/p95 " + ", ".join(
+                        f"{b['slope_median']:.2f}/{b['slope_p95']:.2f}" for b in near
+                    )
+                    e = prof["distance_error_m"]
+                    line += f"  |-tau F - sd| median {e['median']:.3f} p95 {e['p95']:.3f} m"
                 if "export_cpu_ms" in row:
                     e = row["export_cpu_ms"]
                     line += "  export ms k200/k1000 " + " ".join(

@@ -1,13 +1,13 @@
 """Train the shipped pair field on exact rectangle geometry and write it with its measured accuracy.
 
-    python scripts/train_pair_field.py [--steps 6000] [--seed 0] [--out field/data/pair_field.pt]
+    python scripts/train_pair_field.py [--steps 12000] [--seed 0] [--out field/data/pair_field.pt]
     python scripts/train_pair_field.py --bench-only [--update-report]   # time the shipped field's export
 
 Writes ``<out>`` (weights) and ``<out stem>.json``: the training command, seed and config, the
 trained size ranges, the training time, the held-out accuracy (overall and in bands around the
 contact boundary, :func:`field.pair.evaluate_pair_field`), the parity check against torch and the
 CPU time of the CasADi export's value / Jacobian / Hessian for k = 200 and 1000 columns.
-Deterministic for a given seed (one torch thread); a few minutes on one core.
+Deterministic for a given seed (one torch thread); about 4 CPU minutes (12000 steps).
 """
 
 from __future__ import annotations
@@ -96,7 +96,11 @@ def main(argv=None) -> int:
     ap.add_argument("--clip-free", type=float, default=PairTrainConfig.clip_free)
     ap.add_argument("--clip-inside", type=float, default=PairTrainConfig.clip_inside)
     ap.add_argument("--cls-weight", type=float, default=PairTrainConfig.cls_weight)
+    ap.add_argument("--cls-loss", default=PairTrainConfig.cls_loss, choices=("bce", "hinge"))
+    ap.add_argument("--cls-margin", type=float, default=PairTrainConfig.cls_margin)
     ap.add_argument("--gap-scale", type=float, default=PairEncoding().gap_scale, help="m, gap features")
+    ap.add_argument("--max-gap", action=argparse.BooleanOptionalAction, default=True,
+                    help="add the smooth maximum gap feature (field.encodings.PairEncoding)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--timing-repeats", type=int, default=20)
     ap.add_argument("--bench-only", action="store_true", help="only time the export of the field at --out")
@@ -114,7 +118,7 @@ def main(argv=None) -> int:
             print(f"updated export_cpu_ms in {path}")
         return 0
     hidden = tuple(int(h) for h in args.hidden.split(","))
-    encoding = PairEncoding(gap_scale=args.gap_scale)
+    encoding = PairEncoding(gap_scale=args.gap_scale, max_gap=args.max_gap)
     model = PairField(encoding, activation=args.activation, hidden=hidden, seed=args.seed)
     cfg = PairTrainConfig(
         steps=args.steps,
@@ -125,6 +129,8 @@ def main(argv=None) -> int:
         clip_free=args.clip_free,
         clip_inside=args.clip_inside,
         cls_weight=args.cls_weight,
+        cls_loss=args.cls_loss,
+        cls_margin=args.cls_margin,
     )
     model, report = train_pair_field(cfg, model, log_every=max(1, args.steps // 10))
     model.eval()

@@ -1,5 +1,6 @@
 """Pair field: exact rectangle geometry, symmetry of the encoding, the shipped weights, export."""
 
+import dataclasses
 import json
 import math
 from importlib import resources
@@ -243,3 +244,53 @@ def test_sizes_as_constants_export_declares_only_pose_derivatives():
     assert hess.nnz() <= 9 * k
     with pytest.raises(ValueError, match="differentiated inputs"):
         field.to_casadi(model, k, n_var=8)
+
+
+def test_distance_targets_and_loss():
+    from field.losses import distance_target, field_loss, signed_by_label
+
+    sd = np.array([-10.0, -0.5, 0.0, 0.25, 5.0])
+    np.testing.assert_allclose(distance_target(sd, 0.25, 8.0, 12.0), [12.0, 2.0, 0.0, -1.0, -8.0])
+    # the exact labels overrule a sampled distance's sign (there the target is the boundary)
+    np.testing.assert_allclose(signed_by_label([0.1, -0.1, 0.2], [True, False, False]), [0.0, 0.0, 0.2])
+    logits = torch.tensor([0.5, -2.0])
+    label = torch.tensor([1.0, 0.0])
+    bce = field_loss(logits, label, None, torch.tensor(1.0), 0.0)
+    both = field_loss(logits, label, torch.tensor([0.5, -2.0]), torch.tensor(1.0), 2.0)
+    assert torch.isclose(both, 2.0 * bce)  # an exact regression fit leaves the BCE share
+    with pytest.raises(ValueError, match="loss"):
+        PairTrainConfig(loss="hinge")
+
+
+def test_distance_training_gives_a_distance_like_logit():
+    cfg = PairTrainConfig(steps=400, batch=1024, n_heldout=3000, lr=1e-2, loss="distance", tau=0.25,
+                          cls_weight=1.0)
+    model, rep = train_pair_field(cfg, PairField(hidden=(32, 32), seed=0))
+    assert rep["accuracy"]["uniform"]["accuracy"] > 0.95
+    bands = {tuple(b["sd_m"]): b for b in rep["logit_profile"]["bands"]}
+    for band in ((-0.25, 0.0), (0.0, 0.25)):  # about 1 / tau = 4 per m across the contact boundary
+        assert 1.5 < bands[band]["slope_median"] < 10.0
+    # deeper overlaps push harder; far apart is flat near -clip_free
+    assert bands[(-2.0, -1.0)]["logit_median"] > bands[(-0.5, -0.25)]["logit_median"] + 1.0
+    assert bands[(2.0, 4.0)]["logit_median"] < bands[(0.5, 1.0)]["logit_median"] - 2.0
+    # the BCE field of the same budget is a classifier: far steeper at the boundary
+    bce, rep_bce = train_pair_field(dataclasses.replace(cfg, loss="bce"), PairField(hidden=(32, 32), seed=0))
+    steep = {tuple(b["sd_m"]): b for b in rep_bce["logit_profile"]["bands"]}
+    assert steep[(0.0, 0.25)]["slope_median"] > 2 * bands[(0.0, 0.25)]["slope_median"]
+
+
+def test_shipped_field_is_distance_like():
+    from field.pair import logit_profile
+
+    model = load_pair_field()
+    prof = logit_profile(model, 0.25, n=20000, seed=78)
+    bands = {tuple(b["sd_m"]): b for b in prof["bands"]}
+    # a moderate, roughly constant slope across contact (the BCE field had 80-250 per m there) ...
+    for band in ((-0.5, -0.25), (-0.25, 0.0), (0.0, 0.25), (0.25, 0.5)):
+        assert 3.0 < bands[band]["slope_median"] < 5.5 and bands[band]["slope_p95"] < 8.0
+    # ... a logit that keeps growing with the penetration depth and is flat far apart
+    medians = [bands[b]["logit_median"] for b in sorted(bands)]
+    assert all(a > b for a, b in zip(medians[:-1], medians[1:], strict=True))
+    assert bands[(2.0, 4.0)]["logit_median"] == pytest.approx(-8.0, abs=0.2)
+    assert prof["distance_error_m"]["median"] < 0.03
+    assert pair_field_report()["config"]["loss"] == "distance"
