@@ -65,8 +65,11 @@ class InitialPathConfig:
     - heading_bins, cell: the closed set's heading cells per turn and position cell (m; at most
       0.6 step, so that a step leaves its cell).
     - margin: clearance beyond the disc cover the search always keeps (m). clearance: the one it
-      prefers (m; the NLP's field keeps a 0.3 m safety margin): an arc with less costs up to
-      ``clearance_cost`` times its length more, shortcuts and goal shots keep it where they can.
+      prefers (m): an arc with less costs up to ``clearance_cost`` times its length more, shortcuts
+      and goal shots keep it where they can. 1.5 m, cost 5: the NLP keeps a 0.3 m safety margin and
+      a learned field errs by decimetres near obstacles; from a path preferring 0.5 m (cost 1) the
+      ipopt plans of downtown (seed 0) and random_city 5, 6, 8 collided at corners, from 1.5 m (cost 5)
+      downtown, overpass and random_city 6 were solved (scripts/bench_robustness.py).
       disc_overhang: how far the covering discs may reach past the car's sides (m).
     - heuristic_weight: weight on the heuristic (> 1 trades optimality for speed).
     - steer_cost, change_cost: extra cost per metre at full steering and per metre-equivalent of a
@@ -91,8 +94,8 @@ class InitialPathConfig:
     heading_bins: int = 72
     cell: float = 1.0
     margin: float = 0.1
-    clearance: float = 0.5
-    clearance_cost: float = 1.0
+    clearance: float = 1.5
+    clearance_cost: float = 5.0
     disc_overhang: float = 0.1
     heuristic_weight: float = 2.0
     steer_cost: float = 0.05
