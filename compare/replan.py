@@ -23,7 +23,9 @@ Three variants per (scenario, seed, deviation), each driven by the same simulate
   prediction only when it moved by more than ``--prediction-tolerance`` m anywhere over the horizon,
   because every new prediction costs a field refinement with the per-plan field. A replan that is
   not ``solved`` is not driven: the car keeps its current plan if that is still collision-free against
-  the prediction, else takes the new plan if that is, else brakes along its current path.
+  the prediction, else takes the new plan if that is, else brakes along its current path. A warm
+  replan starts from the planner's last result, a rejected one too; after 3 replans in a row that
+  are not solved (``--restart-after``) the next one plans cold from the car's state and time.
   Time is simulated: the car waits while the planner thinks (``--latency``: it drives on with the
   old plan for the replan's measured wall time, and the next replan starts when this one is done).
 - ``open_loop``: the first plan, driven unchanged.
@@ -382,6 +384,8 @@ class LoopSettings:
     heading within the goal's tolerance plus this. extra_time [s]: the drive ends this long after the
     first plan's end if the goal is not reached. emergency_decel [m/s^2]: braking along the path
     when no plan is safe. check_dt [s]: sampling of the driven trajectory for the exact check.
+    restart_after: after this many replans in a row that are not "solved", plan cold from the car's
+    state (see :class:`Replanner`; 0: never).
     """
 
     rate_hz: float = 10.0
@@ -396,8 +400,12 @@ class LoopSettings:
     extra_time: float = 30.0
     emergency_decel: float = 6.0
     check_dt: float = 0.05
+    restart_after: int = 3
 
     def __post_init__(self) -> None:
+        if isinstance(self.restart_after, bool) or not isinstance(self.restart_after, int) \
+                or self.restart_after < 0:
+            raise ValueError(f"restart_after must be an integer >= 0, got {self.restart_after!r}")
         if not (math.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 100.0):
             raise ValueError(f"rate_hz must be in (0, 100] Hz, got {self.rate_hz}")
         if self.prediction not in PREDICTIONS:
@@ -458,31 +466,103 @@ class LoopResult:
     crashed: bool = False  # the drive ended at a collision with the true world
 
 
-def _replan_once(planner, car, t: float, truths: Sequence[CarTruth], current: Trajectory,
+def shifted_obstacle(obs: MovingObstacle, dt: float) -> MovingObstacle:
+    """``obs`` on a clock that runs ``dt`` s ahead (its times + dt)."""
+    ex = (obs.existence[0] + dt, obs.existence[1] + dt)
+    return MovingObstacle(obs.length, obs.width, obs.t + dt, obs.x, obs.y, obs.theta, ex)
+
+
+def rebased_scenario(scenario: Scenario, pose: tuple[float, float, float], v: float, t: float,
+                     obstacles: Sequence[MovingObstacle]) -> Scenario:
+    """``scenario`` started at ``pose`` (x, y, theta) with speed ``v`` (m/s) at time ``t`` (s), on a clock
+    that starts there: ``obstacles`` (scenario clock) and the goal time window moved by -t. ValueError
+    when the goal window has passed."""
+    from dnfomp_nlp.scenario import StartGoalPose
+
+    region = scenario.goal_region
+    if region.time is not None:
+        lo, hi = region.time[0] - t, region.time[1] - t
+        if hi <= 0.0:
+            raise ValueError(f"the goal time window {list(region.time)} s has passed at {t:.1f} s")
+        region = dataclasses.replace(region, time=(max(lo, 0.0), hi))
+    return dataclasses.replace(scenario, start=StartGoalPose(pose[0], pose[1], pose[2], max(v, 0.0)),
+                               goal_region=region,
+                               moving_obstacles=tuple(shifted_obstacle(o, -t) for o in obstacles))
+
+
+class Replanner:
+    """The loop's side of a ``dnfomp_nlp.Planner``: replans on the scenario clock, the prediction last
+    handed to the planner, and cold restarts.
+
+    Warm replans start from the planner's last result, also a rejected one; after ``restart_after``
+    replans in a row that are not "solved" (0: never), the next one is a cold plan: a new Planner on
+    the scenario started at the car's state and time (:func:`rebased_scenario`), whose clock runs
+    ``offset`` s behind the scenario's. ``make_planner(scenario)`` builds one (same method, seed,
+    poses and options).
+    """
+
+    def __init__(self, planner, scenario: Scenario, make_planner, restart_after: int) -> None:
+        self.planner, self.scenario, self.make_planner = planner, scenario, make_planner
+        self.restart_after = int(restart_after)
+        self.offset = 0.0
+        self.failures = 0
+        self.obstacles = tuple(planner.scenario.moving_obstacles)  # the planner's world, scenario clock
+
+    def world(self) -> Scenario:
+        """The scenario as the planner now sees it (its last prediction), on the scenario clock."""
+        return self.scenario.with_moving_obstacles(self.obstacles)
+
+    def replan(self, t: float, start: tuple[float, float, float, float], preds, update: bool):
+        """One replan at ``t``; returns (PlanResult with its trajectory on the scenario clock, cold)."""
+        if update:
+            self.obstacles = tuple(preds)
+        cold = self.restart_after > 0 and self.failures >= self.restart_after
+        if cold:
+            self.failures = 0
+            scenario = rebased_scenario(self.scenario, start[:3], start[3], t, self.obstacles)
+            planner = self.make_planner(scenario)
+            res = planner.plan()  # a cold plan that raises leaves the warm planner in place
+            self.planner, self.offset = planner, t
+        else:
+            moved = [shifted_obstacle(o, -self.offset) for o in preds] if update else None
+            res = self.planner.replan(start=start, t0=t - self.offset, moving_obstacles=moved)
+        self.failures = 0 if res.status == "solved" else self.failures + 1
+        if self.offset:
+            tr = res.trajectory
+            res = dataclasses.replace(res, trajectory=Trajectory(tr.x, tr.y, tr.theta, tr.t + self.offset))
+        return res, cold
+
+    def failed(self) -> None:
+        """A replan raised: it counts as not solved."""
+        self.failures += 1
+
+
+def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], current: Trajectory,
                  driver: PlanFollower, s: LoopSettings) -> tuple[dict[str, Any], Trajectory | None]:
     """One replan at time ``t`` from the car's state; (its record, the plan to drive or None = keep)."""
     preds = [predict_obstacle(c, t, s.prediction, s.prediction_horizon) for c in truths]
-    shift = prediction_shift(planner.scenario.moving_obstacles, preds, current, t, s.prediction_horizon,
-                             s.relevance_radius)
+    shift = prediction_shift(rp.obstacles, preds, current, t, s.prediction_horizon, s.relevance_radius)
     update = shift > s.prediction_tolerance
     x, y, th = car.pose
     start = (x, y, th, max(car.v, 0.0))
     entry: dict[str, Any] = {"t": round(t, 6), "prediction_updated": bool(update),
                              "prediction_shift": shift if math.isfinite(shift) else None}
     cpu = time.process_time()
+    res = None
     try:
-        res = planner.replan(start=start, t0=t, moving_obstacles=preds if update else None)
+        res, entry["cold"] = rp.replan(t, start, preds, update)
     except ValueError as err:
-        res, entry["error"] = None, str(err).splitlines()[0][:200]
+        entry["error"] = str(err).splitlines()[0][:200]
     if res is None and update:
         # the planner refused the new prediction (see the report: an empty focus set raises in the
         # field's refinement); replan with the prediction it has rather than not at all
         entry["prediction_updated"] = False
         try:
-            res = planner.replan(start=start, t0=t)
+            res, entry["cold"] = rp.replan(t, start, preds, False)
         except ValueError as err:
             entry["error"] += f"; without the update: {str(err).splitlines()[0][:200]}"
     if res is None:
+        rp.failed()
         entry.update(status="error", wall_s=None, cpu_s=time.process_time() - cpu, iterations=0,
                      decision="kept")
         return entry, None
@@ -494,7 +574,7 @@ def _replan_once(planner, car, t: float, truths: Sequence[CarTruth], current: Tr
     from dnfomp_nlp.geometry import check_trajectory
 
     rest = remainder_from(current, t)
-    if rest is not None and check_trajectory(planner.scenario, rest).collision_free:
+    if rest is not None and check_trajectory(rp.world(), rest).collision_free:
         entry["decision"] = "kept"
         return entry, None
     if res.collision_free:
@@ -505,11 +585,12 @@ def _replan_once(planner, car, t: float, truths: Sequence[CarTruth], current: Tr
 
 
 def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth], car,
-                settings: LoopSettings, planner=None, follower: FollowerConfig = DEFAULT_FOLLOWER,
-                vehicle: VehicleParams = DEFAULT_VEHICLE) -> LoopResult:
+                settings: LoopSettings, planner: Replanner | None = None,
+                follower: FollowerConfig = DEFAULT_FOLLOWER, vehicle: VehicleParams = DEFAULT_VEHICLE
+                ) -> LoopResult:
     """Drive ``car`` from ``first``'s start toward ``scenario``'s goal. With a ``planner`` (a
-    ``dnfomp_nlp.Planner`` whose last plan is ``first``) replan at ``settings.rate_hz`` from the car's
-    state with the prediction of ``truths`` (:func:`predict_obstacle`); without one follow ``first``.
+    :class:`Replanner` whose planner's last plan is ``first``) replan at ``settings.rate_hz`` from the
+    car's state with the prediction of ``truths`` (:func:`predict_obstacle`); else follow ``first``.
 
     The drive ends at the goal (:func:`at_goal`), at a crash (the exact footprint against the true
     world, checked on every state at each tick of the replanning clock) or ``extra_time`` s after
@@ -608,6 +689,7 @@ def replan_summary(replans: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "decisions": decisions,
         "prediction_updates": sum(1 for r in replans if r.get("prediction_updated")),
         "planner_errors": sum(1 for r in replans if r.get("error")),
+        "cold_plans": sum(1 for r in replans if r.get("cold")),
         "replan_wall_median": wall["median"], "replan_wall_p95": wall["p95"], "replan_wall_max": wall["max"],
         "replan_cpu_median": cpu["median"], "replan_cpu_p95": cpu["p95"],
     }
@@ -707,7 +789,12 @@ def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: s
         rec = {**base, "variant": variant}
         if variant == "closed_loop":
             car, vehicle = _new_car(s, announced)
-            result = closed_loop(announced, first.trajectory, truths, car, s.loop, planner, vehicle=vehicle)
+
+            def make_planner(scenario, seed=seed, options=options):
+                return Planner(scenario, method=s.method, seed=seed, n_poses=s.n_poses, **options)
+
+            rp = Replanner(planner, announced, make_planner, s.loop.restart_after)
+            result = closed_loop(announced, first.trajectory, truths, car, s.loop, rp, vehicle=vehicle)
             rec.update(replan_summary(result.replans), replans=result.replans)
         elif variant == "open_loop":
             car, vehicle = _new_car(s, announced)
@@ -741,8 +828,8 @@ def table(records_: Sequence[dict[str, Any]]) -> str:
     """Markdown table: one row per (scenario, deviation, variant), seeds aggregated."""
     head = ("| scenario | deviation | variant | collision-free | min clearance to car m, median [min] | "
             "reached goal | driving time s | replans solved | replan wall ms median / p95 | "
-            "replan CPU ms median / p95 | not driven: kept / unsolved / brake |")
-    rows = [head, "|" + "---|" * 11]
+            "replan CPU ms median / p95 | not driven: kept / unsolved / brake | cold plans |")
+    rows = [head, "|" + "---|" * 12]
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in records_:
         groups.setdefault((r["scenario"], r["deviation"], r["variant"]), []).append(r)
@@ -756,13 +843,14 @@ def table(records_: Sequence[dict[str, Any]]) -> str:
         w, c = _quantiles(walls), _quantiles(cpus)
         dec = {k: sum(r.get("decisions", {}).get(k, 0) for r in rs)
                for k in ("kept", "new_unsolved", "brake")}
-        fallbacks = f"{dec['kept']} / {dec['new_unsolved']} / {dec['brake']} |"
+        fallbacks = (f"{dec['kept']} / {dec['new_unsolved']} / {dec['brake']} | "
+                     f"{sum(r.get('cold_plans', 0) for r in rs)} |")
         rows.append(
             f"| {scen} | {dev} | {variant} | {sum(r['collision_free'] for r in rs)}/{n} | "
             f"{np.median(clear):.2f} [{min(clear):.2f}] | {sum(r['reached_goal'] for r in rs)}/{n} | "
             f"{(f'{np.median(times):.1f}' if times else '-')} | {solved}/{total} | "
             f"{_ms(w['median'])} / {_ms(w['p95'])} | {_ms(c['median'])} / {_ms(c['p95'])} | "
-            + (fallbacks if variant == "closed_loop" else "- |"))
+            + (fallbacks if variant == "closed_loop" else "- | - |"))
     return "\n".join(rows) + "\n"
 
 
@@ -988,6 +1076,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prediction-tolerance", type=float, default=LoopSettings.prediction_tolerance,
                    help="a new prediction goes to the planner when it moved more than this (m)")
     p.add_argument("--rate", type=float, default=10.0, help="replanning rate, Hz (default 10)")
+    p.add_argument("--restart-after", type=int, default=LoopSettings.restart_after,
+                   help="plan cold from the car's state after this many replans in a row that are not "
+                        "solved (0: never; default %(default)s)")
     p.add_argument("--latency", action="store_true",
                    help="the car drives on with the old plan while the planner thinks (its measured wall "
                         "time) instead of simulated time")
@@ -1035,7 +1126,7 @@ def resolve(args: argparse.Namespace) -> Cli:
     if not 3 <= n_poses <= 1000:
         raise ValueError(f"--n-poses must be between 3 and 1000, got {n_poses}")
     loop = LoopSettings(rate_hz=args.rate, latency=args.latency, prediction=args.prediction,
-                        prediction_tolerance=args.prediction_tolerance)
+                        prediction_tolerance=args.prediction_tolerance, restart_after=args.restart_after)
     if args.vehicle == "st":
         from compare.vehicle import commonroad_parameters
 

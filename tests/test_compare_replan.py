@@ -254,7 +254,7 @@ def test_bad_input_is_one_line_and_exit_2(args, message, capsys):
 def test_latency_mode_switches_plans_only_after_the_planner_has_thought():
     """--latency: the car drives on with its plan for each replan's measured wall time, and the next
     replan starts when this one is done (at most at the replanning rate)."""
-    from compare.replan import LoopSettings, closed_loop, make_truth
+    from compare.replan import LoopSettings, Replanner, closed_loop, make_truth
     from compare.vehicle import KinematicCar
     from dnfomp_nlp.planner import Planner
 
@@ -262,7 +262,8 @@ def test_latency_mode_switches_plans_only_after_the_planner_has_thought():
     planner = Planner(scenario, "ipopt", seed=0, n_poses=30)
     first = planner.plan().trajectory
     truths = make_truth(scenario, Deviation("late", 0, 4.0, delay=1.0), t_end=40.0)
-    result = closed_loop(scenario, first, truths, KinematicCar(), LoopSettings(latency=True), planner)
+    rp = Replanner(planner, scenario, lambda sc: Planner(sc, "ipopt", seed=0, n_poses=30), 3)
+    result = closed_loop(scenario, first, truths, KinematicCar(), LoopSettings(latency=True), rp)
     reps = result.replans
     assert len(reps) >= 5
     for a, b in zip(reps, reps[1:], strict=False):
@@ -283,3 +284,30 @@ def test_latency_mode_switches_plans_only_after_the_planner_has_thought():
         moved.append(float(np.hypot(*(car - plan.poses[0, :2]))))
         assert np.hypot(*(car - plan.at(np.array([t]))[0, :2])) < 0.5
     assert max(moved) > 0.3
+
+
+def test_a_cold_restart_plans_from_the_car_state_on_the_scenario_clock():
+    from compare.replan import Replanner, rebased_scenario
+    from dnfomp_nlp.planner import Planner
+
+    scenario = small_crossing()
+    planner = Planner(scenario, "ipopt", seed=0, n_poses=30)
+    first = planner.plan().trajectory
+    rp = Replanner(planner, scenario, lambda sc: Planner(sc, "ipopt", seed=0, n_poses=30), restart_after=2)
+    t = 1.5
+    x, y, th, _ = first.at(np.array([t]))[0]
+    start = (float(x), float(y) + 0.3, float(th), 9.0)
+    rebased = rebased_scenario(scenario, start[:3], start[3], t, scenario.moving_obstacles)
+    car, moved = scenario.moving_obstacles[0], rebased.moving_obstacles[0]
+    np.testing.assert_allclose(moved.pose_at([0.5]), car.pose_at([t + 0.5]))  # its clock starts at t
+    assert (rebased.start.x, rebased.start.y, rebased.start.v) == (start[0], start[1], 9.0)
+    rp.failures = 2  # two replans in a row were not solved: the next one is cold
+    res, cold = rp.replan(t, start, list(scenario.moving_obstacles), False)
+    assert cold and rp.offset == t and rp.failures == (0 if res.status == "solved" else 1)
+    assert res.trajectory.t[0] == pytest.approx(t)
+    np.testing.assert_allclose(res.trajectory.poses[0, :2], start[:2], atol=1e-6)
+    # then warm again on the new planner, still on the scenario clock
+    later = res.trajectory.at(np.array([t + 0.1]))[0]
+    res2, cold2 = rp.replan(t + 0.1, (*map(float, later[:3]), 9.0), list(scenario.moving_obstacles), False)
+    assert not cold2 and res2.trajectory.t[0] == pytest.approx(t + 0.1)
+    assert check_trajectory(scenario, res2.trajectory).collision_free == res2.collision_free
