@@ -109,3 +109,14 @@ def test_the_factored_field_plans_without_training_per_plan(scenario):
     assert first.status in PLAN_STATUSES and (first.status == "solved") == (
         first.collision_free and first.converged
     )
+    # distance-like fields (logit ~ -sd / 0.25 m): a gradient out of the car, one clean solve
+    assert first.status == "solved"
+    # a schedule change is new NLP parameters: a warm replan, no training, verified collision-free
+    from dnfomp_nlp.planner import Planner
+
+    planner = Planner(scenario, "ipopt", seed=0, n_poses=30, field_model="factored", **TEST_MAP)
+    planner.plan()
+    car = scenario.moving_obstacles[0]
+    late = [MovingObstacle(car.length, car.width, car.t + 0.5, car.x, car.y, car.theta)]
+    moved = planner.replan(moving_obstacles=late)
+    assert moved.status == "solved" and moved.timings["field_training"] < 0.1
