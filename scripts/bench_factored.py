@@ -123,6 +123,12 @@ def _median(values) -> float:
     return statistics.median(values) if values else float("nan")
 
 
+def _per_iteration_ms(record: dict) -> float:
+    """Solve wall ms per IPOPT iteration of a plan or replan (NaN without iterations)."""
+    solve, its = record.get("timings", {}).get("solve", float("nan")), record.get("iterations", 0)
+    return 1e3 * solve / its if its else float("nan")
+
+
 def summary(rows: list[dict]) -> str:
     """A markdown table: per scenario and model, the cold verdict, round iterations, time, and replans."""
     lines = [
@@ -143,8 +149,9 @@ def summary(rows: list[dict]) -> str:
         )
     lines.append("")
     lines.append("| model | cold solved | cold iterations median | cold s median | replans solved | "
-                 "replan iterations median | replan ms median | replan ms max |")
-    lines.append("|---|---|---|---|---|---|---|---|")
+                 "replans collision-free | replan iterations median | replan ms median | replan ms max | "
+                 "solve ms per iteration median |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for label in dict.fromkeys(r["label"] for r in rows):
         mine = [r for r in rows if r["label"] == label]
         reps = [p for r in mine for p in r["replans"]]
@@ -154,8 +161,10 @@ def summary(rows: list[dict]) -> str:
             f"{_median(r['cold']['iterations'] for r in mine):.0f} | "
             f"{_median(r['cold']['total_s'] for r in mine):.2f} | "
             f"{sum(p['status'] == 'solved' for p in reps)}/{len(reps)} | "
+            f"{sum(bool(p['collision_free']) for p in reps)}/{len(reps)} | "
             f"{_median(p['iterations'] for p in reps):.0f} | {_median(ms):.0f} | "
-            f"{max((m for m in ms if m == m), default=float('nan')):.0f} |"
+            f"{max((m for m in ms if m == m), default=float('nan')):.0f} | "
+            f"{_median(_per_iteration_ms(p) for p in [r['cold'] for r in mine] + reps):.1f} |"
         )
     return "\n".join(lines)
 
