@@ -24,7 +24,7 @@ import numpy as np
 from dnfomp_nlp import factored
 from dnfomp_nlp.geometry import CollisionReport, label_function, moving_focus_poses
 from dnfomp_nlp.trajectory import Trajectory
-from formulations.nlp import Nlp, build_nlp, n_field_points
+from formulations.nlp import Nlp, build_nlp, n_field_points, structure
 
 
 class CollisionModel:
@@ -160,6 +160,7 @@ class FactoredField(CollisionModel):
         self.map_field = cached.model
         self.map_report = dict(cached.meta) if cached.meta else {}
         self.map_loaded = bool(cached.loaded)
+        self.map_path = str(cached.path) if cached.path is not None else None
         map_config = self.map_report.get("config", {})
         # m per logit unit of a distance-like map field (0: a classifier, no margin knob)
         self.map_tau = float(map_config.get("tau", 0.0)) if map_config.get("loss") == "distance" else 0.0
@@ -196,11 +197,27 @@ class FactoredField(CollisionModel):
         return self.map_field
 
     def build(self, problem, config) -> Nlp:
+        """The NLP for ``problem``: from the process's cache of built factored NLPs when one with the
+        same map field file, pair field, structure, slots, obstacle grid and configuration exists (a new
+        problem and obstacle trajectories are parameters and bounds), else built and cached."""
+        if config.nlp.collision != "penalty":
+            raise ValueError("the factored collision model supports nlp.collision='penalty' only")
+        key = None
+        if self.map_path is not None:  # a field that is not in the file cache has no stable identity
+            key = (self.map_path, self.fc, config.weights, config.nlp, structure(problem), self.n_slots,
+                   tuple(self.grid.tolist()), self.ego_size)
+            nlp = factored.cached_nlp(key)
+            if nlp is not None:
+                return nlp.with_problem(problem).with_field_params(self.params())
+        nlp = self._build(problem, config)
+        if key is not None:
+            factored.cache_nlp(key, nlp)
+        return nlp
+
+    def _build(self, problem, config) -> Nlp:
         from field.export import to_casadi
 
         k = n_field_points(problem, config.nlp)
-        if config.nlp.collision != "penalty":
-            raise ValueError("the factored collision model supports nlp.collision='penalty' only")
         map_fn = to_casadi(self.map_field, k)
         pair_fn = (
             to_casadi(self.pair_field, k * self.n_slots, n_var=3) if self.n_slots else None

@@ -22,6 +22,7 @@ time (the plan stays near its initial path: the NLP's trust region, the road).
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -235,6 +236,28 @@ class _LazyTarget:
         if self.fn is None:
             self.fn = FootprintDistance(self.scenario, self.cutoff)
         return self.fn(poses)
+
+
+#: built factored NLPs kept per process, least recently used first out (an NLP with its solver
+#: instances is a few MB; building one costs 0.6 s, more than a warm solve)
+_NLP_CACHE_SIZE = 4
+_NLP_CACHE: OrderedDict = OrderedDict()
+
+
+def cached_nlp(key):
+    """The NLP cached under ``key`` (see ``FactoredField.build``), or None."""
+    nlp = _NLP_CACHE.get(key)
+    if nlp is not None:
+        _NLP_CACHE.move_to_end(key)
+    return nlp
+
+
+def cache_nlp(key, nlp) -> None:
+    """Keep ``nlp`` under ``key`` (hashable), dropping the least recently used beyond the cache size."""
+    _NLP_CACHE[key] = nlp
+    _NLP_CACHE.move_to_end(key)
+    while len(_NLP_CACHE) > _NLP_CACHE_SIZE:
+        _NLP_CACHE.popitem(last=False)
 
 
 def select_obstacles(scenario, route: np.ndarray, config: FactoredConfig) -> tuple[int, ...]:

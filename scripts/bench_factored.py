@@ -4,7 +4,8 @@ For each scenario (the built-ins and ``dnfomp_nlp.traffic.TRAFFIC_CASES``) and c
 
 - ``cold``: ``Planner(scenario, "ipopt", seed, field_model=...).plan()``: the verdict
   (``status == "solved"``), the rounds and the IPOPT iterations of each, the total time without a
-  first-time map-field training (reported apart, ``map_field_one_off``);
+  first-time map-field training (reported apart, ``map_field_one_off``); ``again``: a second planner's
+  first plan of the same scenario in this process (the factored model reuses its cached NLP);
 - replans, each from the cold plan's state: the start advanced 1 s along the plan
   (``replan(t0=1.0)``) and every moving obstacle's schedule shifted by each of ``--shifts`` s
   (``replan(moving_obstacles=...)``): verdict, iterations, rounds, ``timings["total"]``.
@@ -100,6 +101,9 @@ def run(name: str, model: str, seed: int, options: dict, shifts: tuple[float, ..
     cold = planner.plan()
     row = {"scenario": name, "model": model, "seed": seed, "cold": _record(cold, scenario)}
     row["map_field_one_off_s"] = cold.timings.get("map_field_one_off", 0.0)
+    # the same plan again in this process: cached map field and (factored) cached NLP and solver
+    again = Planner(scenario, "ipopt", seed=seed, field_model=model, **options).plan()
+    row["again"] = _record(again, scenario)
     state = planner._state
     replans = []
     cases = [("advance", {"t0": ADVANCE})]
@@ -132,9 +136,9 @@ def _per_iteration_ms(record: dict) -> float:
 def summary(rows: list[dict]) -> str:
     """A markdown table: per scenario and model, the cold verdict, round iterations, time, and replans."""
     lines = [
-        "| scenario | model | cold | rounds: iterations | cold s | cost | replans solved | "
+        "| scenario | model | cold | rounds: iterations | cold s | again s | cost | replans solved | "
         "replan iterations | replan ms |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         c = r["cold"]
@@ -145,13 +149,13 @@ def summary(rows: list[dict]) -> str:
         rep_ms = ", ".join(f"{1e3 * p['total_s']:.0f}" for p in reps)
         lines.append(
             f"| {r['scenario']} | {r['label']} | {c['status']} | {its} | {c['total_s']:.2f} | "
-            f"{c['cost']:.1f} | {ok}/{len(reps)} | {rep_its} | {rep_ms} |"
+            f"{r['again']['total_s']:.2f} | {c['cost']:.1f} | {ok}/{len(reps)} | {rep_its} | {rep_ms} |"
         )
     lines.append("")
-    lines.append("| model | cold solved | cold iterations median | cold s median | replans solved | "
-                 "replans collision-free | replan iterations median | replan ms median | replan ms max | "
-                 "solve ms per iteration median |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("| model | cold solved | cold iterations median | cold s median | again s median | "
+                 "replans solved | replans collision-free | replan iterations median | replan ms median | "
+                 "replan ms max | solve ms per iteration median |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for label in dict.fromkeys(r["label"] for r in rows):
         mine = [r for r in rows if r["label"] == label]
         reps = [p for r in mine for p in r["replans"]]
@@ -160,6 +164,7 @@ def summary(rows: list[dict]) -> str:
             f"| {label} | {sum(r['cold']['status'] == 'solved' for r in mine)}/{len(mine)} | "
             f"{_median(r['cold']['iterations'] for r in mine):.0f} | "
             f"{_median(r['cold']['total_s'] for r in mine):.2f} | "
+            f"{_median(r['again']['total_s'] for r in mine):.2f} | "
             f"{sum(p['status'] == 'solved' for p in reps)}/{len(reps)} | "
             f"{sum(bool(p['collision_free']) for p in reps)}/{len(reps)} | "
             f"{_median(p['iterations'] for p in reps):.0f} | {_median(ms):.0f} | "

@@ -104,8 +104,9 @@ def test_the_factored_field_plans_without_training_per_plan(scenario):
     )  # the first plan on this map trains its map field
     again = plan(scenario, "ipopt", seed=1, n_poses=30, field_model="factored", **TEST_MAP)
     assert "map_field_one_off" not in again.timings and again.timings["field_training"] < 1.0  # cached
-    # nothing in the factored plan depends on the seed: the same plan
+    # nothing in the factored plan depends on the seed: the same plan, from the same (cached) NLP
     np.testing.assert_array_equal(first.trajectory.poses, again.trajectory.poses)
+    assert again.extra["warm_state"].nlp.cache is first.extra["warm_state"].nlp.cache
     assert first.status in PLAN_STATUSES and (first.status == "solved") == (
         first.collision_free and first.converged
     )
