@@ -1053,8 +1053,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None,
                    help=f"{', '.join(SCENARIOS)}, 'all' (every built-in), or a scenario .json / CommonRoad "
                         ".xml path (required unless --replot)")
-    p.add_argument("--replot", type=Path, default=None, metavar="REPLAN_JSON",
-                   help="only redraw replan.md and replan.png beside an earlier run's replan.json")
+    p.add_argument("--replot", type=Path, nargs="+", default=None, metavar="REPLAN_JSON",
+                   help="only redraw replan.md and replan.png beside earlier runs' replan.json files and "
+                        "print their records in one table")
     p.add_argument("--deviation", default=",".join(DEFAULT_DEVIATIONS),
                    help=f"comma list of {', '.join(DEVIATIONS)} (default {','.join(DEFAULT_DEVIATIONS)}: "
                         "separate runs)")
@@ -1204,9 +1205,9 @@ def run_scenario(label: str, scenario: Scenario, cli: Cli, log=_say) -> dict[str
     return doc
 
 
-def replot(path: Path) -> tuple[Path, Path]:
-    """Redraw the table and the figure of an earlier run from its ``replan.json``; ValueError when the
-    file is not one."""
+def replot(path: Path) -> tuple[Path, Path, list[dict[str, Any]]]:
+    """Redraw the table and the figure of an earlier run from its ``replan.json``; (table, figure,
+    records). ValueError when the file is not one."""
     try:
         doc = json.loads(Path(path).read_text())
         scenario = Scenario.from_dict(doc["scenario"])
@@ -1217,18 +1218,22 @@ def replot(path: Path) -> tuple[Path, Path]:
     folder = Path(path).parent
     md = records.write_text(folder / "replan.md", f"# {PROG}: {label}\n\n" + table(recs))
     png = plot_case_figure(scenario, cases, recs, folder / "replan.png")
-    return md, png
+    return md, png, recs
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.replot is not None:
-        try:
-            md, png = replot(args.replot)
-        except ValueError as err:
-            parser.error(str(err).splitlines()[0])
-        print(f"{md}, {png}")
+        every = []
+        for path in args.replot:
+            try:
+                md, png, recs = replot(path)
+            except ValueError as err:
+                parser.error(str(err).splitlines()[0])
+            print(f"{md}, {png}")
+            every += recs
+        print(table(every))
         return 0
     if args.scenario is None:
         parser.error("--scenario is required (or --replot REPLAN_JSON)")

@@ -229,6 +229,11 @@ def test_closed_loop_writes_the_table_the_figure_and_the_journal(small_run):
     assert image.shape[0] > 400 and image.shape[1] > 1000
     lines = (out / "runs.jsonl").read_text().splitlines()
     assert len(lines) == 3 and json.loads(lines[0])["variant"] == "closed_loop"
+    # --replot redraws both from the records alone
+    (out / "replan.png").unlink()
+    (out / "replan.md").write_text("")
+    assert replan_main(["--replot", str(out / "replan.json")]) == 0
+    assert (out / "replan.md").read_text() == text and (out / "replan.png").stat().st_size > 0
 
 
 @pytest.mark.parametrize("args, message", [
@@ -241,6 +246,9 @@ def test_closed_loop_writes_the_table_the_figure_and_the_journal(small_run):
     (["--scenario", "crossing", "--set", "ipopt.no_such_option=1"], "no_such_option"),
     (["--scenario", "crossing", "--set", "adam.iterations=1"], "not among"),
     (["--scenario", "crossing", "--out", "/proc/not-writable"], "not writable"),
+    (["--scenario", "crossing", "--restart-after", "-1"], "restart_after"),
+    (["--replot", "/nonexistent/replan.json"], "not a compare.replan record"),
+    ([], "--scenario is required"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, capsys):
     with pytest.raises(SystemExit) as info:
