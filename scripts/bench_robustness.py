@@ -26,7 +26,9 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from dnfomp_nlp.planning import NoPathError, plan
+from compare.options import typed_options
+from dnfomp_nlp.config import resolves
+from dnfomp_nlp.planning import NoPathError, make_config, plan
 from dnfomp_nlp.scenarios import random_city
 from dnfomp_nlp.traffic import TRAFFIC_CASES
 
@@ -46,13 +48,13 @@ def failure_kind(status: str, first_collision: dict | None) -> str:
     return "solver"
 
 
-def run_one(scenario_name: str, make, method: str, seed: int) -> dict:
-    """One plan as a flat record (never raises)."""
+def run_one(scenario_name: str, make, method: str, seed: int, options: dict | None = None) -> dict:
+    """One plan as a flat record (never raises); options: the method's settings (dotted paths)."""
     t0 = time.perf_counter()
     base = {"scenario": scenario_name, "method": method, "seed": seed}
     try:
         scenario = make()
-        r = plan(scenario, method, seed=seed)
+        r = plan(scenario, method, seed=seed, **(options or {}))
     except NoPathError as err:
         return {
             **base,
@@ -79,6 +81,7 @@ def run_one(scenario_name: str, make, method: str, seed: int) -> dict:
         "rounds": r.rounds,
         "iterations": r.iterations,
         "initial_path_s": r.timings.get("initial_path", float("nan")),
+        "one_off_s": r.timings.get("map_field_one_off", 0.0),
         "total_s": r.timings["total"],
         "message": r.message,
     }
@@ -136,11 +139,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default="ipopt,sqp_osqp,adam")
     p.add_argument("--out", type=Path, default=Path("results/robustness"))
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="PATH=VALUE",
+                   help="a setting for every method whose config has it, e.g. --set field_model=factored")
     args = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
     methods = [m for m in args.methods.split(",") if m]
+    texts = dict(item.split("=", 1) for item in args.settings)
+    # typed by each method's config tree (bad settings fail here, before any run)
+    options = {}
+    for m in methods:
+        mine = {k: v for k, v in texts.items() if resolves(make_config(m), k)}
+        options[m] = typed_options(m, mine, make_config)
     args.out.mkdir(parents=True, exist_ok=True)
     journal = args.out / "runs.jsonl"
     done = {}
@@ -155,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in methods:
             if (name, m, 0) in done:
                 continue
-            r = run_one(name, make, m, 0)
+            r = run_one(name, make, m, 0, options[m])
             rows.append(r)
             with journal.open("a") as fh:
                 fh.write(json.dumps(r, default=str) + "\n")
