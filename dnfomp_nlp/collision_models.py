@@ -52,6 +52,12 @@ class CollisionModel:
         """Follow a changed world (new obstacle predictions); False when the NLP must be rebuilt."""
         raise NotImplementedError
 
+    def fork(self) -> CollisionModel:
+        """A copy for a later plan (a replan): adapting or retargeting it leaves this one as it is."""
+        twin = copy.copy(self)
+        twin.seconds = 0.0
+        return twin
+
     @property
     def field(self) -> Any:
         return None
@@ -117,9 +123,20 @@ class ScenarioField(CollisionModel):
             return nlp
         return nlp.with_field(self._export(nlp.n_field_points))
 
+    def fork(self) -> CollisionModel:
+        twin = super().fork()
+        twin._shared_trainer = True  # copied on its first change
+        return twin
+
+    def _own_trainer(self) -> None:
+        if getattr(self, "_shared_trainer", False):
+            self.trainer = copy.deepcopy(self.trainer)
+            self._shared_trainer = False
+
     def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
         steps = self.config.loop.refine_steps
         if steps > 0:
+            self._own_trainer()
             _timed(
                 self,
                 self.trainer.refine,
@@ -132,9 +149,9 @@ class ScenarioField(CollisionModel):
         return float(self.trainer.evaluate(poses)["accuracy"])
 
     def retarget(self, scenario, guarded, route: np.ndarray) -> bool:
-        """A copy of the field (the earlier plan's stays as it was), refined on the new labels."""
+        """The field refined on the new labels (a forked model's trainer is copied first)."""
         t0 = time.perf_counter()
-        self.trainer = copy.deepcopy(self.trainer)
+        self._own_trainer()
         self.trainer.label_fn = label_function(guarded)
         if self.config.loop.focus:
             self.trainer.focus = moving_focus_poses(scenario, route)
@@ -204,8 +221,16 @@ class FactoredField(CollisionModel):
             raise ValueError("the factored collision model supports nlp.collision='penalty' only")
         key = None
         if self.map_path is not None:  # a field that is not in the file cache has no stable identity
-            key = (self.map_path, self.fc, config.weights, config.nlp, structure(problem), self.n_slots,
-                   tuple(self.grid.tolist()), self.ego_size)
+            key = (
+                self.map_path,
+                self.fc,
+                config.weights,
+                config.nlp,
+                structure(problem),
+                self.n_slots,
+                tuple(self.grid.tolist()),
+                self.ego_size,
+            )
             nlp = factored.cached_nlp(key)
             if nlp is not None:
                 return nlp.with_problem(problem).with_field_params(self.params())
@@ -249,6 +274,11 @@ class FactoredField(CollisionModel):
             return False
         self.growth[i] += 0.25
         return True
+
+    def fork(self) -> CollisionModel:
+        twin = super().fork()
+        twin.growth = dict(self.growth)
+        return twin
 
     def retarget(self, scenario, guarded, route: np.ndarray) -> bool:
         self._set_world(scenario, route)

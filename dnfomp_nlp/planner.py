@@ -150,7 +150,7 @@ class Planner:
         timings = Timings()
         loop = state.config.loop
         guarded = with_margin(scenario, loop.safety_margin)
-        model = state.model
+        model = state.model.fork()  # the last plan's model stays as it was
         keeps_nlp = True
         if moving_obstacles is not None or tau > 0:
             seconds = model.seconds
@@ -163,7 +163,7 @@ class Planner:
         # from them took a median 13.5 IPOPT iterations against 18 from the primal alone (24 replans of
         # the built-ins at t0 = 0.1 .. 2 s, crossing/downtown/overpass seed 0)
         warm = state.warm
-        new = dataclasses.replace(state, problem=problem, guarded=guarded, nlp=nlp, warm=warm)
+        new = dataclasses.replace(state, problem=problem, guarded=guarded, nlp=nlp, warm=warm, model=model)
         best, outcomes = run_rounds(
             new, guess.poses[1:].reshape(-1), timings, REPLAN_ROUNDS, t_start, math.inf
         )

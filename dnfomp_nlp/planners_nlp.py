@@ -16,7 +16,6 @@ config adds ``solver``.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import time
 from collections.abc import Callable
@@ -453,9 +452,8 @@ def resolve_warm(
     t_start = time.perf_counter()
     timings = Timings()
     guarded = with_margin(scenario, loop.safety_margin)
-    model = copy.copy(state.model)
+    model = state.model.fork()
     model.config = dataclasses.replace(state.config, loop=loop)
-    model.seconds = 0.0
     keeps_nlp = model.retarget(scenario, guarded, state.poses)
     timings.field_training += model.seconds
     new = dataclasses.replace(state, model=model, guarded=guarded, nlp=state.nlp if keeps_nlp else None)
