@@ -18,12 +18,14 @@ Three variants per (scenario, seed, deviation), each driven by the same simulate
 - ``closed_loop``: ``dnfomp_nlp.Planner`` plans on the announced world at t = 0, then replans at 10 Hz
   (``--rate``) from the car's current state (pose and speed) with the current prediction. The
   prediction (:func:`predict_obstacle`): a car observed on its schedule (within 0.5 m and 0.5 m/s) is
-  predicted by its schedule; one that is not, by constant speed along its announced route from where
-  it is seen now (the route is known from the map, the timing is not). The planner gets a new
+  predicted by its schedule; one that is not, by its observed acceleration along its announced route
+  from where it is seen now, its speed held between 0 and its announced speed (the route is known
+  from the map, the timing is not; ``--prediction route-cv``: constant speed). The planner gets a new
   prediction only when it moved by more than ``--prediction-tolerance`` m anywhere over the horizon,
   because every new prediction costs a field refinement with the per-plan field. A replan that is
   not ``solved`` is not driven: the car keeps its current plan if that is still collision-free against
-  the prediction, else takes the new plan if that is, else brakes along its current path. A warm
+  the prediction, else takes the new plan if that is, else brakes along its current path if that is;
+  if none is, the one whose first predicted collision comes latest. A warm
   replan starts from the planner's last result, a rejected one too; after 3 replans in a row that
   are not solved (``--restart-after``) the next one plans cold from the car's state and time.
   Time is simulated: the car waits while the planner thinks (``--latency``: it drives on with the
@@ -73,7 +75,7 @@ PROG = "python -m compare.replan"
 DEVIATIONS = ("brake", "late", "none")
 DEFAULT_DEVIATIONS = ("brake", "late")
 VARIANTS = ("closed_loop", "open_loop", "paper_replan")
-PREDICTIONS = ("route-cv", "announced")
+PREDICTIONS = ("route-ca", "route-cv", "announced")
 DEFAULT_SEEDS = 5
 DEFAULT_N_POSES = 100
 QUICK_N_POSES = 40
@@ -293,6 +295,14 @@ class CarTruth:
         speed (m/s) now (a perfect tracker; nothing of its future)."""
         return float(np.interp(t, self.t, self.s)), float(np.interp(t, self.t, self.v))
 
+    def observed_accel(self, t: float, window: float = 0.1) -> float:
+        """The car's acceleration (m/s^2) as a tracker sees it at ``t``: from its speeds ``window`` s
+        apart, the later one now (causal, so it lags a change by about window / 2)."""
+        t0 = max(t - window, float(self.t[0]))
+        if t - t0 <= 1e-9:
+            return 0.0
+        return (float(np.interp(t, self.t, self.v)) - float(np.interp(t0, self.t, self.v))) / (t - t0)
+
 
 def make_truth(announced: Scenario, dev: Deviation, t_end: float) -> list[CarTruth]:
     """Every moving obstacle's truth on [0, t_end] s under ``dev``."""
@@ -318,16 +328,29 @@ def true_scenario(announced: Scenario, truths: Sequence[CarTruth]) -> Scenario:
 
 
 # ============================================================================ prediction
+def ahead_ca(v0: float, a: float, hi: float, tau: np.ndarray) -> np.ndarray:
+    """Distance (m) covered in ``tau`` (K,) s from speed ``v0`` at constant acceleration ``a`` (m/s^2),
+    the speed held within [0, hi] m/s once it gets there."""
+    if abs(a) < 1e-9:
+        return v0 * tau
+    bound = hi if a > 0 else 0.0
+    t_hit = max((bound - v0) / a, 0.0)
+    early = np.minimum(tau, t_hit)
+    return v0 * early + 0.5 * a * early**2 + bound * np.maximum(tau - t_hit, 0.0)
+
+
 def predict_obstacle(car: CarTruth, t: float, rule: str, horizon: float) -> MovingObstacle:
     """The prediction of one car made at time ``t`` (s) from what has been observed up to now (``rule``):
 
-    "route-cv": the announced schedule while the car is observed on it (within ON_SCHEDULE_M and
-    ON_SCHEDULE_MPS); otherwise the car's observed track since t = 0 followed by constant speed along
-    its announced route from its place now, over ``horizon`` s (then held). "announced": always the
-    announced schedule (no prediction updates). A car not in the world now (outside its existence
-    window) is predicted by its schedule. The observed past carries no information about the future
-    the ego plans for; it keeps the planner's focus set (poses of the cars near the route, any time)
-    from going empty once a car has left the route (see the report on ``ScenarioField.retarget``).
+    "route-ca": the announced schedule while the car is observed on it (within ON_SCHEDULE_M and
+    ON_SCHEDULE_MPS); otherwise the car's observed track since t = 0 followed by its observed
+    acceleration along its announced route from its place and speed now, the speed held between 0
+    (a braking car stops) and its announced speed (an accelerating car gets back to it), over
+    ``horizon`` s. "route-cv": the same with constant speed. "announced": always the announced
+    schedule (no prediction updates). A car not in the world now (outside its existence window) is
+    predicted by its schedule. The observed past says nothing of the future the ego plans for; it
+    keeps the planner's focus set (poses of the cars near the route, any time) from going empty once a
+    car has left the route (see the report on ``ScenarioField.retarget``).
     """
     ann = car.announced
     if rule == "announced" or not bool(ann.exists_at([t])[0]):
@@ -338,11 +361,15 @@ def predict_obstacle(car: CarTruth, t: float, rule: str, horizon: float) -> Movi
     if abs(s_obs - s_sched) <= ON_SCHEDULE_M and abs(v_obs - v_sched) <= ON_SCHEDULE_MPS:
         return ann
     past = np.arange(0.0, t - 1e-9, PREDICTION_DT)
-    future = t + np.arange(0.0, horizon + PREDICTION_DT / 2, PREDICTION_DT)
-    ahead = np.minimum(s_obs + v_obs * (future - t), car.route.length)
-    s = np.concatenate([np.interp(past, car.t, car.s), ahead])
+    tau = np.arange(0.0, horizon + PREDICTION_DT / 2, PREDICTION_DT)
+    if rule == "route-ca":
+        hi = max(v_obs, car.route.speed_by_place(s_obs))
+        ahead = s_obs + ahead_ca(v_obs, car.observed_accel(t), hi, tau)
+    else:
+        ahead = s_obs + v_obs * tau
+    s = np.concatenate([np.interp(past, car.t, car.s), np.minimum(ahead, car.route.length)])
     p = car.route.point(s)
-    return MovingObstacle(ann.length, ann.width, np.concatenate([past, future]), p[:, 0], p[:, 1], p[:, 2],
+    return MovingObstacle(ann.length, ann.width, np.concatenate([past, t + tau]), p[:, 0], p[:, 1], p[:, 2],
                           ann.existence)
 
 
@@ -390,7 +417,7 @@ class LoopSettings:
 
     rate_hz: float = 10.0
     latency: bool = False
-    prediction: str = "route-cv"
+    prediction: str = "route-ca"
     prediction_tolerance: float = 0.25
     relevance_radius: float = 15.0
     prediction_horizon: float = 40.0
@@ -571,17 +598,32 @@ def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], curre
     if res.status == "solved":
         entry["decision"] = "new"
         return entry, res.trajectory
+    # not solved: the first of these that is collision-free against the prediction, else the one
+    # whose first predicted collision comes latest
+    world = rp.world()
+    options = [("kept", None, remainder_from(current, t)), ("new_unsolved", res.trajectory, res.trajectory),
+               ("brake", braking_plan(current, driver.along(x, y), car.v, t, s.emergency_decel), None)]
+    best, best_hit = None, -math.inf
+    for name, plan, checked in options:
+        traj = checked if checked is not None else plan
+        if traj is None:
+            continue
+        hit = first_hit(world, traj)
+        if hit > best_hit:
+            best, best_hit = (name, plan), hit
+        if math.isinf(hit):
+            break
+    entry["decision"], plan = best
+    entry["predicted_hit"] = None if math.isinf(best_hit) else best_hit
+    return entry, plan
+
+
+def first_hit(world: Scenario, traj: Trajectory) -> float:
+    """Time (s) of ``traj``'s first collision with ``world`` (exact geometry); inf when none."""
     from dnfomp_nlp.geometry import check_trajectory
 
-    rest = remainder_from(current, t)
-    if rest is not None and check_trajectory(rp.world(), rest).collision_free:
-        entry["decision"] = "kept"
-        return entry, None
-    if res.collision_free:
-        entry["decision"] = "new_unsolved"
-        return entry, res.trajectory
-    entry["decision"] = "brake"
-    return entry, braking_plan(current, driver.along(x, y), car.v, t, s.emergency_decel)
+    report = check_trajectory(world, traj)
+    return math.inf if report.first_collision is None else float(report.first_collision["t"])
 
 
 def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth], car,
@@ -1071,8 +1113,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=sorted(NLP_SOLVERS), default="ipopt", help="the replanning NLP solver")
     p.add_argument("--field-model", choices=FIELD_MODELS, default=make_config("ipopt").field_model,
                    help="the planner's collision model (default: the planner's default)")
-    p.add_argument("--prediction", choices=PREDICTIONS, default="route-cv",
-                   help="what the planner is told about the cars (default route-cv; 'announced': never "
+    p.add_argument("--prediction", choices=PREDICTIONS, default="route-ca",
+                   help="what the planner is told about the cars (default route-ca: observed acceleration "
+                        "along the announced route; route-cv: constant speed; 'announced': never "
                         "updated)")
     p.add_argument("--prediction-tolerance", type=float, default=LoopSettings.prediction_tolerance,
                    help="a new prediction goes to the planner when it moved more than this (m)")

@@ -104,6 +104,26 @@ def test_the_prediction_is_the_schedule_until_the_car_leaves_it():
     # the past is the observed track
     np.testing.assert_allclose(pred.pose_at([2.0])[0, :2], late.obstacle.pose_at([2.0])[0, :2], atol=1e-6)
     assert predict_obstacle(late, 4.0, "announced", 20.0) is ann
+    # at constant speed the acceleration rule is the constant-speed rule
+    np.testing.assert_allclose(predict_obstacle(late, 4.0, "route-cv", 20.0).pose_at(t)[:, :2],
+                               pred.pose_at(t)[:, :2], atol=1e-6)
+
+
+def test_the_acceleration_rule_predicts_where_a_braking_car_stops_and_that_it_gets_back_to_speed():
+    ann = corner_car()
+    scenario = small_crossing().with_moving_obstacles([ann])
+    dev = Deviation("brake", 0, 8.0, brake_time=4.0, decel=6.0, low_speed=0.0, hold=2.0, resume_accel=2.0)
+    (car,) = make_truth(scenario, dev, t_end=40.0)
+    stop = car.obstacle.pose_at([6.0])[0, :2]  # it stopped at 5 s and stands until 7 s
+    ca = predict_obstacle(car, 4.5, "route-ca", 20.0)  # half-way through the braking
+    np.testing.assert_allclose(ca.pose_at([10.0])[0, :2], stop, atol=0.1)
+    cv = predict_obstacle(car, 4.5, "route-cv", 20.0)
+    assert np.hypot(*(cv.pose_at([10.0])[0, :2] - stop)) > 10.0  # constant speed drives on
+    # speeding up again (2 m/s^2 from 7 s): predicted back to its announced 6 m/s, not beyond
+    again = predict_obstacle(car, 8.0, "route-ca", 20.0)
+    s8 = float(np.interp(8.0, car.t, car.s))
+    far = Route.of(ann).point([s8 + 8.0 + 12.0])[0, :2]  # 2 -> 6 m/s in 2 s (8 m), then 2 s at 6 m/s
+    np.testing.assert_allclose(again.pose_at([12.0])[0, :2], far, atol=0.3)
 
 
 def test_prediction_shift_counts_only_where_the_new_prediction_comes_near_the_plan():
