@@ -1047,9 +1047,13 @@ def _case_truth(announced: Scenario, case: dict[str, Any]) -> Scenario:
 
 
 def _conflict_time(truth: Scenario, runs: dict[str, dict[str, Any]], dev: dict[str, Any]) -> float:
-    """When the shown closed loop (else any variant) passes closest to the true car, s."""
+    """The moment to draw, s: the earliest collision of any variant, else when the closed loop (else
+    any variant) passes closest to the true car."""
     from dnfomp_nlp.geometry import clearances
 
+    hits = [r["first_collision"]["t"] for r in runs.values() if r.get("first_collision")]
+    if hits:
+        return float(min(hits))
     r = runs.get("closed_loop") or next(iter(runs.values()), None)
     if r is None or not truth.moving_obstacles:
         return float(dev.get("t_conflict", 0.0))
