@@ -243,11 +243,16 @@ class FactoredField(CollisionModel):
         from field.export import to_casadi
 
         k = n_field_points(problem, config.nlp)
-        map_fn = to_casadi(self.map_field, k)
-        pair_fn = (
-            to_casadi(self.pair_field, k * self.n_slots, n_var=3) if self.n_slots else None
-        )  # sizes: parameters
-        fn = factored.field_function(map_fn, pair_fn, k, self.n_slots, self.grid, self.ego_size, self.fc)
+        if self.fc.field_form == "callback":  # one numpy callback, its own Hessian blocks
+            fn = factored.field_callback(
+                self.map_field, self.pair_field, k, self.n_slots, self.grid, self.ego_size, self.fc
+            )
+        else:
+            map_fn = to_casadi(self.map_field, k)
+            pair_fn = (
+                to_casadi(self.pair_field, k * self.n_slots, n_var=3) if self.n_slots else None
+            )  # sizes: parameters
+            fn = factored.field_function(map_fn, pair_fn, k, self.n_slots, self.grid, self.ego_size, self.fc)
         weights = config.weights
         if self.fc.softplus_beta is not None:
             weights = dataclasses.replace(weights, softplus_beta=self.fc.softplus_beta)

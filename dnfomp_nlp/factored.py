@@ -8,9 +8,9 @@
 - the pair field ``F_pair`` (``field.pair``): trained once, offline, on exact rectangle geometry and
   shipped with the package; its inputs are the ego's pose in the obstacle's frame and both sizes;
 - each moving obstacle's pose at the plan's times comes from its known trajectory, sampled on a
-  uniform grid of the obstacle clock and interpolated in the NLP by a cubic B-spline whose values
-  are NLP parameters (smooth in t, exact at the samples for a car at constant velocity); so time
-  enters exactly and a new schedule changes parameters, not fields.
+  uniform grid of the obstacle clock and interpolated in the NLP piecewise linearly in t between
+  samples that are NLP parameters (exact for a car at constant velocity); so time enters exactly and
+  a new schedule changes parameters, not fields.
 
 An obstacle "slot" of the NLP holds one obstacle: its sampled poses (x, y, unwrapped heading), its
 size and its existence interval; outside that interval its logits are pushed far below the decision
@@ -36,6 +36,8 @@ _SLOT_TAIL = 4
 #: field parameters before the slots: the map field's logit offset
 _HEAD = 1
 _FAR = 1e9  # s: "always" for an existence interval
+#: how the NLP evaluates the factored field (FactoredConfig.field_form)
+FIELD_FORMS = ("callback", "mx")
 
 
 def _map_train_config():
@@ -60,6 +62,11 @@ class FactoredConfig:
     boundary an absent obstacle's logit goes. use_cache: read and write map fields in the user cache
     (``field.cache``); False trains afresh every time (``--no-cache``). map: the map field's training.
     pair_path: a pair field saved by ``field.pair.save_pair_field`` (None: the shipped one).
+    field_form: how the NLP evaluates the fields: "callback" (one numpy callback for the whole
+    factored field with exact Jacobian and its own Lagrangian-Hessian blocks,
+    ``field.factored_export``) or "mx" (two fast exports, CasADi's linear interpolant and the
+    relative-pose transform in an MX graph that CasADi differentiates; the same values, about 2x
+    slower per IPOPT iteration).
     softplus_beta: beta of the collision penalty ``softplus_beta(F)`` with these fields (None: the
     method's ``weights.softplus_beta``, 10, which the per-plan field uses). Both fields' logits are
     about -sd / 0.25 m, so beta 1 spreads the penalty over about 0.25 m of clearance, where beta 10
@@ -77,8 +84,11 @@ class FactoredConfig:
     map: Any = field(default_factory=_map_train_config)
     pair_path: str | None = None
     softplus_beta: float | None = 1.0
+    field_form: str = "callback"
 
     def __post_init__(self) -> None:
+        if self.field_form not in FIELD_FORMS:
+            raise ValueError(f"field_form must be one of {FIELD_FORMS}, got {self.field_form!r}")
         if isinstance(self.max_obstacles, bool) or self.max_obstacles < 1:
             raise ValueError(f"max_obstacles must be a positive integer, got {self.max_obstacles}")
         for name in ("obstacle_radius", "obstacle_dt", "gate_sharpness", "gate_depth"):
@@ -343,6 +353,34 @@ def field_function(
             gates.append(config.gate_depth * (1 - window))
         logits.append(pair_fn(ca.horzcat(*rel)) - ca.horzcat(*gates))
     return ca.Function("factored_field", [pts, q], [ca.horzcat(*logits)], ["P", "q"], ["logits"])
+
+
+def field_callback(
+    map_field,
+    pair_field,
+    k: int,
+    n_slots: int,
+    grid: np.ndarray,
+    ego_size: tuple[float, float],
+    config: FactoredConfig,
+) -> ca.Function:
+    """The same function as :func:`field_function` as one numpy callback
+    (``field.factored_export.factored_to_casadi``): exact Jacobian, exact Hessian blocks and a
+    ``field_hessian`` Function ``(P, q, a, b) -> sum_j a_j g_j g_j' + b_j Hess(F_j)`` for the NLP.
+    map_field, pair_field: the torch models (not their exports); pair_field may be None without slots."""
+    from field.factored_export import HEAD, SLOT_TAIL, FactoredLayout, factored_to_casadi
+
+    if (HEAD, SLOT_TAIL) != (_HEAD, _SLOT_TAIL):  # slot_params writes the layout the callback reads
+        raise RuntimeError("field.factored_export's parameter layout differs from slot_params'")
+    layout = FactoredLayout(
+        k=int(k),
+        n_slots=int(n_slots),
+        grid=tuple(float(v) for v in grid),
+        ego_size=tuple(float(v) for v in ego_size),
+        gate_sharpness=float(config.gate_sharpness),
+        gate_depth=float(config.gate_depth),
+    )
+    return factored_to_casadi(map_field, pair_field if n_slots else None, layout)
 
 
 def _pair_inputs(ego: ca.MX, obstacle: ca.MX, size: ca.MX, ego_size: tuple[float, float]) -> ca.MX:

@@ -487,11 +487,46 @@ def _field_hessian(field_fn: ca.Function, config: NlpConfig, weights: Weights, k
     pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", n_q)
     lam_f, lam_c = ca.MX.sym("lam_f"), ca.MX.sym("lam_c", m if config.collision == "constraint" else 0)
     logits = _field_call(field_fn, pts, q)
+    own = _own_hessian(field_fn, k, n_q, m)
+    if own is not None:
+        # gamma = sum_j phi_j(F_j): the field's Hessian blocks weighted by phi'' (outer products of
+        # its gradients) and phi' (its curvature), no AD through the field
+        if config.collision == "penalty":
+            c, beta = lam_f * (weights.col / k), weights.softplus_beta
+            sig = 1.0 / (1.0 + ca.exp(-beta * logits))  # softplus' ; softplus'' = beta sig (1 - sig)
+            a, b = c * beta * sig * (1 - sig), c * sig
+        else:
+            a, b = ca.MX.zeros(m, 1), lam_c
+        h = own(pts, q, a, b) if field_fn.n_in() == 2 else own(pts, a, b)
+        return ca.Function("field_hessian", [pts, q, lam_f, lam_c], [h])
     if config.collision == "penalty":
         gamma = lam_f * (weights.col / k) * CASADI.sum(CASADI.softplus(logits, weights.softplus_beta))
     else:
         gamma = ca.dot(lam_c, logits)
     return ca.Function("field_hessian", [pts, q, lam_f, lam_c], [ca.hessian(gamma, pts)[0]])
+
+
+def _own_hessian(field_fn: Any, k: int, n_q: int, m: int) -> ca.Function | None:
+    """A field function's own weighted Hessian, when it has one (``field_fn.field_hessian``):
+    ``(P 4 x k, [q,] a m x 1, b m x 1) -> sum_j a_j grad F_j grad F_j' + b_j hess F_j`` (4k x 4k, with
+    respect to vec(P)), i.e. the Hessian of ``sum_j phi_j(F_j)`` for ``a = phi''(F)``, ``b = phi'(F)``."""
+    own = getattr(field_fn, "field_hessian", None)
+    if own is None:
+        return None
+    n_in = field_fn.n_in() + 2
+    sizes = [(4, k), (n_q, 1), (m, 1), (m, 1)] if n_in == 4 else [(4, k), (m, 1), (m, 1)]
+    if (
+        not isinstance(own, ca.Function)
+        or own.n_in() != n_in
+        or own.n_out() != 1
+        or [own.size_in(i) for i in range(n_in)] != sizes
+        or own.size_out(0) != (4 * k, 4 * k)
+    ):
+        raise ValueError(
+            f"field_fn.field_hessian must map {sizes} to a {4 * k} x {4 * k} Hessian, got inputs "
+            f"{[own.size_in(i) for i in range(own.n_in())] if isinstance(own, ca.Function) else type(own)}"
+        )
+    return own
 
 
 def build_nlp(

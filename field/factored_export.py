@@ -1,0 +1,551 @@
+"""One CasADi callback for the whole factored collision field, with exact first and second derivatives.
+
+``(P 4 x k, q) -> logits 1 x k (1 + M)``: the map field at every column of P (x, y, theta) plus an
+offset, then, for each of M obstacle slots, the pair field at the column's pose in the obstacle's
+frame at the column's time t, minus the slot's existence gate. Everything between P and the two
+networks is written out by hand in numpy here (the obstacle pose, piecewise linear in t on the
+obstacle grid; the relative pose; the gate), with the chain rule to second order, and the networks'
+passes are :mod:`field.kernels`' (the fast export's numerics). It replaces an MX graph of two fast
+exports, a mapped linear interpolant and the transform, which CasADi differentiated at every call
+(``dnfomp_nlp.factored.field_function(form="mx")``), with the same values.
+
+The parameters ``q`` (:class:`FactoredLayout`): ``q[0]`` the map logits' offset, then per slot the
+obstacle's poses at the grid (L x 3: x, y, unwrapped heading; pose-major), its length and width (m)
+and its existence interval ``[t_start, t_end]`` (s). Logit ``g k + i`` is group g (0: map, m + 1:
+slot m) at column i. A slot's logit is ``F_pair(dx, dy, dtheta, length, width, ego_length,
+ego_width) - depth (1 - window(t))``, ``window = sigmoid(b (t - t_start)) sigmoid(b (t_end - t))``.
+
+Derivatives are taken with respect to P only: the parameters q are declared constant (structurally
+zero derivatives), as the pair export with ``n_var=3`` already declared the sizes. Each logit depends
+on one column of P, so its gradient is a 4-vector (3 for the map group: no t) and its Hessian a 4 x 4
+block. Three ways to get second derivatives:
+
+- the value callback's Jacobian callback has a Jacobian too (CasADi's ``(m 4k) x 4k`` layout), so
+  ``ca.hessian`` of any expression of the logits works as with a fast export;
+- ``fun.field_hessian``: ``(P, q, a (m x 1), b (m x 1)) -> H (4k x 4k)``, block-diagonal,
+  ``H = sum_j a_j g_j g_j' + b_j Hess(F_j)``, the Hessian of ``sum_j phi_j(F_j)`` for ``a = phi''(F)``,
+  ``b = phi'(F)``: an NLP hands over its penalty's (or constraint multipliers') weights and gets the
+  field's share of the Lagrangian Hessian in one numpy call (``formulations.nlp`` uses it when a
+  field function has it);
+- :meth:`FactoredEvaluator.blocks` in numpy.
+
+All callbacks share one :class:`FactoredEvaluator` that remembers the last (P, q): IPOPT's value,
+gradient and Hessian at one point cost one forward, one first-order and one second-order pass.
+Like the fast export, the callbacks work in MX graphs only and are pinned for the life of the process
+(CasADi holds only a raw pointer to a Python callback).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from field.export import _pin
+from field.kernels import FrozenNetwork, first_order, forward, freeze, second_order
+
+#: parameters before the slots: the map logits' offset
+HEAD = 1
+#: parameters of a slot after its L x 3 poses: length, width (m), existence start, end (s)
+SLOT_TAIL = 4
+
+
+@dataclass(frozen=True)
+class FactoredLayout:
+    """Shapes and constants of a factored field function.
+
+    k: columns of P (poses); n_slots: obstacle slots M (0: the map field only); grid: the obstacle
+    clock's sample times (s, increasing, at least 2 when n_slots > 0); ego_size: (length, width) m the
+    pair field sees; gate_sharpness b (1/s) and gate_depth (logit units) of the existence gate.
+    """
+
+    k: int
+    n_slots: int
+    grid: tuple[float, ...]
+    ego_size: tuple[float, float]
+    gate_sharpness: float
+    gate_depth: float
+
+    def __post_init__(self) -> None:
+        if isinstance(self.k, bool) or int(self.k) != self.k or self.k < 1:
+            raise ValueError(f"k must be a positive number of poses, got {self.k!r}")
+        if isinstance(self.n_slots, bool) or int(self.n_slots) != self.n_slots or self.n_slots < 0:
+            raise ValueError(f"n_slots must be a non-negative integer, got {self.n_slots!r}")
+        g = np.asarray(self.grid, dtype=float)
+        if self.n_slots and (g.ndim != 1 or g.size < 2 or not np.all(np.diff(g) > 0)):
+            raise ValueError("grid must hold at least 2 increasing times (s) when there are slots")
+        if len(self.ego_size) != 2 or not all(v > 0 for v in self.ego_size):
+            raise ValueError(f"ego_size must be (length, width) > 0 m, got {self.ego_size}")
+        if not (self.gate_sharpness > 0 and self.gate_depth > 0):
+            raise ValueError("gate_sharpness and gate_depth must be positive")
+
+    @property
+    def n_grid(self) -> int:
+        return len(self.grid)
+
+    @property
+    def per_slot(self) -> int:
+        return 3 * self.n_grid + SLOT_TAIL
+
+    @property
+    def n_params(self) -> int:
+        """Entries of q."""
+        return HEAD + self.per_slot * self.n_slots
+
+    @property
+    def n_groups(self) -> int:
+        return 1 + self.n_slots
+
+    @property
+    def n_logits(self) -> int:
+        return self.k * self.n_groups
+
+
+# ---------------------------------------------------------------------------------------------
+# the transform from P to the pair field's inputs, by hand
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    """1 / (1 + exp(-x)), as the MX graph writes it (exp may overflow to inf: the value is then 0)."""
+    with np.errstate(over="ignore"):
+        return 1.0 / (1.0 + np.exp(-x))
+
+
+def obstacle_track(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Piecewise-linear obstacle poses at times t and their rates d/dt (the second derivative is 0).
+
+    grid (L,) s; values (M, L, 3); t (k,) s. Returns poses and rates, each (M, k, 3). Times outside
+    the grid are clamped to it (rate 0); at a knot the segment to its right is used and at a grid end
+    half the rate is returned, as CasADi's linear interpolant after ``fmin(fmax(t, t_0), t_L)`` does.
+    """
+    lo, hi = grid[0], grid[-1]
+    tc = np.clip(t, lo, hi)
+    j = np.clip(np.searchsorted(grid, tc, side="right") - 1, 0, grid.size - 2)
+    g0, h = grid[j], grid[j + 1] - grid[j]
+    v0, v1 = values[:, j, :], values[:, j + 1, :]  # (M, k, 3)
+    slope = (v1 - v0) / h[None, :, None]
+    pose = v0 + slope * (tc - g0)[None, :, None]
+    factor = np.where((t > lo) & (t < hi), 1.0, np.where((t == lo) | (t == hi), 0.5, 0.0))
+    return pose, slope * factor[None, :, None]
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    """The ego pose in each slot's obstacle frame, and its derivatives with respect to (x, y, theta, t).
+
+    u (M, k, 3): dx, dy (m), dtheta (rad); ju (M, k, 3, 4): du/dv; the second derivatives'
+    nonzeros (M, k): d2dx / dx dt, d2dx / dy dt, d2dx / dt2, d2dy / dx dt, d2dy / dy dt, d2dy / dt2
+    (d2 dtheta = 0; the obstacle pose is linear in t).
+    """
+
+    u: np.ndarray
+    ju: np.ndarray | None = None
+    d2: tuple[np.ndarray, ...] | None = None
+
+
+def relative_pose(pts: np.ndarray, pose: np.ndarray, rate: np.ndarray | None = None) -> RelativePose:
+    """pts (k, 4) ego poses; pose, rate (M, k, 3) obstacle poses and d/dt (None: values only)."""
+    ox, oy, oth = pose[..., 0], pose[..., 1], pose[..., 2]
+    c, s = np.cos(oth), np.sin(oth)
+    rx, ry = pts[None, :, 0] - ox, pts[None, :, 1] - oy
+    dx, dy = c * rx + s * ry, c * ry - s * rx
+    u = np.stack([dx, dy, pts[None, :, 2] - oth], axis=-1)
+    if rate is None:
+        return RelativePose(u)
+    vx, vy, w = rate[..., 0], rate[..., 1], rate[..., 2]
+    ju = np.zeros(u.shape + (4,))
+    ju[..., 0, 0], ju[..., 0, 1] = c, s
+    ju[..., 1, 0], ju[..., 1, 1] = -s, c
+    ju[..., 2, 2] = 1.0
+    along, across = c * vx + s * vy, s * vx - c * vy  # obstacle velocity in its frame (across: minus)
+    ju[..., 0, 3] = w * dy - along
+    ju[..., 1, 3] = across - w * dx
+    ju[..., 2, 3] = -w
+    d2 = (-s * w, c * w, 2 * w * across - w * w * dx, -c * w, -s * w, 2 * w * along - w * w * dy)
+    return RelativePose(u, ju, d2)
+
+
+@dataclass(frozen=True)
+class Gate:
+    """``depth (1 - window(t))`` of every slot and column, (M, k), with d/dt and d2/dt2."""
+
+    value: np.ndarray
+    d1: np.ndarray
+    d2: np.ndarray
+
+
+def existence_gate(t: np.ndarray, start: np.ndarray, end: np.ndarray, sharpness: float, depth: float) -> Gate:
+    """t (k,) s; start, end (M,) s. window = sigmoid(b (t - start)) sigmoid(b (end - t))."""
+    b = sharpness
+    s0 = _sigmoid(b * (t[None, :] - start[:, None]))
+    s1 = _sigmoid(b * (end[:, None] - t[None, :]))
+    w = s0 * s1
+    dw = b * w * (s1 - s0)
+    d2w = b * b * w * ((s1 - s0) ** 2 + s1 * s1 + s0 * s0 - s1 - s0)
+    return Gate(depth * (1.0 - w), -depth * dw, -depth * d2w)
+
+
+# ---------------------------------------------------------------------------------------------
+# numerics
+
+
+@dataclass(frozen=True)
+class _Point:
+    """What is known at one (P, q): forward passes, then first and second order when asked."""
+
+    pts: np.ndarray  # (k, 4)
+    offset: float
+    pose: np.ndarray | None  # (M, k, 3)
+    rate: np.ndarray | None
+    gate: Gate | None
+    pair_x: np.ndarray | None  # (M k, 7) pair-field inputs, slot-major
+    map_fwd: object
+    pair_fwd: object
+    value: np.ndarray  # (m,)
+
+
+class FactoredEvaluator:
+    """The factored field's values and derivatives in numpy, remembering the last (P, q).
+
+    map_ff: the frozen map field (3 inputs); pair_ff: the frozen pair field differentiated with
+    respect to its first 3 inputs (``freeze(pair, n_var=3)``; None without slots).
+    """
+
+    def __init__(self, map_ff: FrozenNetwork, pair_ff: FrozenNetwork | None, layout: FactoredLayout):
+        if map_ff.n_in != 3:
+            raise ValueError(f"the map field must take 3 inputs (x, y, theta), got {map_ff.n_in}")
+        if layout.n_slots and (pair_ff is None or pair_ff.n_in != 7 or pair_ff.n_var != 3):
+            raise ValueError("slots need a pair field of 7 inputs frozen with n_var=3")
+        self.map_ff, self.pair_ff, self.layout = map_ff, pair_ff, layout
+        self.grid = np.asarray(layout.grid, dtype=np.float64)
+        self._key: bytes | None = None
+        self._point: _Point | None = None
+        self._first: tuple[np.ndarray, np.ndarray] | None = None
+        self._blocks: np.ndarray | None = None
+        self._pair_fo = self._map_fo = self._rel = None
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _check(self, pts: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lay = self.layout
+        # copies: a callback's inputs are views of CasADi's buffers, overwritten by later calls
+        pts = np.array(pts, dtype=np.float64)
+        q = np.array(q, dtype=np.float64).reshape(-1)
+        if pts.shape != (lay.k, 4):
+            raise ValueError(f"poses must have shape ({lay.k}, 4) (columns x, y, theta, t), got {pts.shape}")
+        if q.size != lay.n_params:
+            raise ValueError(f"q must have {lay.n_params} entries, got {q.size}")
+        return pts, q
+
+    def _slots(self, q: np.ndarray):
+        lay = self.layout
+        blocks = q[HEAD:].reshape(lay.n_slots, lay.per_slot)
+        values = blocks[:, : 3 * lay.n_grid].reshape(lay.n_slots, lay.n_grid, 3)
+        tail = blocks[:, 3 * lay.n_grid :]
+        return values, tail[:, 0:2], tail[:, 2], tail[:, 3]
+
+    def _at(self, pts: np.ndarray, q: np.ndarray) -> _Point:
+        pts, q = self._check(pts, q)
+        key = pts.tobytes() + q.tobytes()
+        if key == self._key:
+            return self._point
+        lay = self.layout
+        map_fwd = forward(self.map_ff, pts[:, :3])
+        parts = [map_fwd.value + q[0]]
+        pose = rate = gate = pair_x = pair_fwd = None
+        if lay.n_slots:
+            values, sizes, start, end = self._slots(q)
+            pose, rate = obstacle_track(self.grid, values, pts[:, 3])
+            rel = relative_pose(pts, pose)
+            m, k = lay.n_slots, lay.k
+            pair_x = np.empty((m, k, 7))
+            pair_x[..., :3] = rel.u
+            pair_x[..., 3:5] = sizes[:, None, :]
+            pair_x[..., 5:7] = lay.ego_size
+            pair_x = pair_x.reshape(m * k, 7)
+            pair_fwd = forward(self.pair_ff, pair_x)
+            gate = existence_gate(pts[:, 3], start, end, lay.gate_sharpness, lay.gate_depth)
+            parts.append(pair_fwd.value - gate.value.reshape(-1))
+        value = np.concatenate(parts)
+        self._key = key
+        self._point = _Point(pts, float(q[0]), pose, rate, gate, pair_x, map_fwd, pair_fwd, value)
+        self._first = self._blocks = self._pair_fo = self._map_fo = self._rel = None
+        return self._point
+
+    # -- passes -------------------------------------------------------------------------------
+    def value(self, pts: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(m,) logits, group-major (map, then each slot), at P (k, 4) = P' of the NLP."""
+        return self._at(pts, q).value
+
+    def first(self, pts: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Logits (m,) and gradients (G, k, 4) with respect to each logit's column (x, y, theta, t)."""
+        pt = self._at(pts, q)
+        if self._first is not None:
+            return self._first
+        lay = self.layout
+        grads = np.zeros((lay.n_groups, lay.k, 4))
+        self._map_fo = first_order(self.map_ff, pt.pts[:, :3], pt.map_fwd)
+        grads[0, :, :3] = self._map_fo.grad
+        if lay.n_slots:
+            self._rel = relative_pose(pt.pts, pt.pose, pt.rate)
+            self._pair_fo = first_order(self.pair_ff, pt.pair_x, pt.pair_fwd)
+            gp = self._pair_fo.grad.reshape(lay.n_slots, lay.k, 3)
+            grads[1:] = np.einsum("mka,mkav->mkv", gp, self._rel.ju)
+            grads[1:, :, 3] -= pt.gate.d1
+        self._first = (pt.value, grads)
+        return self._first
+
+    def blocks(self, pts: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(G, k, 4, 4): each logit's Hessian with respect to its column (x, y, theta, t)."""
+        self.first(pts, q)
+        if self._blocks is not None:
+            return self._blocks
+        lay, pt = self.layout, self._point
+        out = np.zeros((lay.n_groups, lay.k, 4, 4))
+        out[0, :, :3, :3] = second_order(self.map_ff, self._map_fo)
+        if lay.n_slots:
+            m, k = lay.n_slots, lay.k
+            hp = second_order(self.pair_ff, self._pair_fo).reshape(m, k, 3, 3)
+            gp = self._pair_fo.grad.reshape(m, k, 3)
+            ju = self._rel.ju
+            hv = np.einsum("mkav,mkab,mkbw->mkvw", ju, hp, ju)
+            xt, yt, tt, xt2, yt2, tt2 = self._rel.d2
+            g0, g1 = gp[..., 0], gp[..., 1]
+            cross_x, cross_y = g0 * xt + g1 * xt2, g0 * yt + g1 * yt2
+            hv[..., 0, 3] += cross_x
+            hv[..., 3, 0] += cross_x
+            hv[..., 1, 3] += cross_y
+            hv[..., 3, 1] += cross_y
+            hv[..., 3, 3] += g0 * tt + g1 * tt2 - pt.gate.d2
+            out[1:] = hv
+        self._blocks = out
+        return out
+
+    def weighted_hessian(self, pts: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(k, 4, 4): ``sum_j a_j g_j g_j' + b_j Hess(F_j)`` per column; a, b (m,) in logit order."""
+        lay = self.layout
+        a = np.asarray(a, dtype=np.float64).reshape(lay.n_groups, lay.k)
+        b = np.asarray(b, dtype=np.float64).reshape(lay.n_groups, lay.k)
+        _, grads = self.first(pts, q)
+        blocks = self.blocks(pts, q)
+        h = np.einsum("gk,gkvw->kvw", b, blocks)
+        ag = a[..., None] * grads
+        h += np.einsum("gkv,gkw->kvw", ag, grads)
+        return h
+
+
+# ---------------------------------------------------------------------------------------------
+# CasADi callbacks
+
+
+def _csc_order(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Permutation putting (row, col) entries into CasADi's nonzero order (column-major)."""
+    return np.lexsort((rows, cols))
+
+
+@dataclass(frozen=True)
+class _Patterns:
+    """Sparsity of the Jacobian (m x 4k), its Jacobian ((m 4k) x 4k) and the weighted Hessian (4k x 4k),
+    with the gather index taking numpy's natural order of the nonzeros into CasADi's."""
+
+    jac: ca.Sparsity
+    jac_take: np.ndarray  # indices into grads (G, k, 4).ravel()
+    hess: ca.Sparsity
+    hess_take: np.ndarray  # indices into blocks (G, k, 4, 4).ravel()
+    whess: ca.Sparsity  # block-diagonal 4 x 4 per column
+    whess_take: np.ndarray  # indices into (k, 4, 4).ravel()
+
+
+def _patterns(lay: FactoredLayout) -> _Patterns:
+    k, n_g, m = lay.k, lay.n_groups, lay.n_logits
+    g, i, a = np.meshgrid(np.arange(n_g), np.arange(k), np.arange(4), indexing="ij")
+    live = (g > 0) | (a < 3)  # the map logits do not depend on t
+    flat = np.ravel_multi_index((g, i, a), (n_g, k, 4))[live]
+    rows, cols = (g * k + i)[live], (4 * i + a)[live]
+    order = _csc_order(rows, cols)
+    jac = ca.Sparsity.triplet(m, 4 * k, rows[order].tolist(), cols[order].tolist())
+    g, i, a, b = np.meshgrid(np.arange(n_g), np.arange(k), np.arange(4), np.arange(4), indexing="ij")
+    live = (g > 0) | ((a < 3) & (b < 3))
+    flat_h = np.ravel_multi_index((g, i, a, b), (n_g, k, 4, 4))[live]
+    # d vec(J) / d vec(P): J[g k + i, 4 i + a] is entry (g k + i) + (4 i + a) m of vec(J)
+    rows_h, cols_h = ((g * k + i) + (4 * i + a) * m)[live], (4 * i + b)[live]
+    order_h = _csc_order(rows_h, cols_h)
+    hess = ca.Sparsity.triplet(m * 4 * k, 4 * k, rows_h[order_h].tolist(), cols_h[order_h].tolist())
+    i, a, b = np.meshgrid(np.arange(k), np.arange(4), np.arange(4), indexing="ij")
+    flat_w = np.ravel_multi_index((i, a, b), (k, 4, 4)).ravel()
+    rows_w, cols_w = (4 * i + a).ravel(), (4 * i + b).ravel()
+    order_w = _csc_order(rows_w, cols_w)
+    whess = ca.Sparsity.triplet(4 * k, 4 * k, rows_w[order_w].tolist(), cols_w[order_w].tolist())
+    return _Patterns(jac, flat[order], hess, flat_h[order_h], whess, flat_w[order_w])
+
+
+def _array(buf, shape) -> np.ndarray:
+    return np.frombuffer(buf, dtype=np.float64).reshape(shape)
+
+
+def _write(buf, values: np.ndarray) -> None:
+    if buf is not None:  # CasADi passes None for an output nobody asked for
+        np.frombuffer(buf, dtype=np.float64)[:] = values.reshape(-1)
+
+
+class _Base(ca.Callback):
+    """Fixed shapes; the first two inputs are P (4 x k) and q; outputs given by their sparsities."""
+
+    def __init__(self, name: str, ev: FactoredEvaluator, pat: _Patterns, in_sp, out_sp, opts=None):
+        ca.Callback.__init__(self)
+        self.ev, self.pat = ev, pat
+        self.k, self.nq = ev.layout.k, ev.layout.n_params
+        self._in_sp, self._out_sp = list(in_sp), list(out_sp)
+        self._children: list = []  # derivative callbacks must outlive this one
+        self.construct(name, dict(opts or {}))
+
+    def get_n_in(self):
+        return len(self._in_sp)
+
+    def get_n_out(self):
+        return len(self._out_sp)
+
+    def get_sparsity_in(self, i):
+        return self._in_sp[i]
+
+    def get_sparsity_out(self, i):
+        return self._out_sp[i]
+
+    def has_eval_buffer(self):
+        return True
+
+    def _pq(self, arg) -> tuple[np.ndarray, np.ndarray]:
+        # P's column-major buffer is the (k, 4) array of poses; q a vector
+        return _array(arg[0], (self.k, 4)), _array(arg[1], (self.nq,))
+
+
+class _Hess(_Base):
+    """(P, q, logits, J_P, J_q) -> dJ_P/dP in CasADi's (m 4k) x 4k layout; every other block is zero."""
+
+    def __init__(self, name, ev, pat, parent_in, opts=None):
+        nq = ev.layout.n_params
+        # outputs, output-major: d(J_P, J_q) / d(P, q, logits); only dJ_P / dP is not zero
+        n_rows = (pat.jac.numel(), pat.jac.size1() * nq)
+        n_cols = [sp.numel() for sp in parent_in]
+        outs = [
+            pat.hess if (o, i) == (0, 0) else ca.Sparsity(n_rows[o], n_cols[i])
+            for o in range(2)
+            for i in range(3)
+        ]
+        in_sp = [*parent_in, pat.jac, ca.Sparsity(pat.jac.size1(), nq)]
+        super().__init__(name, ev, pat, in_sp, outs, opts)
+
+    def eval_buffer(self, arg, res):
+        pts, q = self._pq(arg)
+        _write(res[0], self.ev.blocks(pts, q).reshape(-1)[self.pat.hess_take])
+        return 0
+
+
+class _Jac(_Base):
+    """(P, q, logits) -> (J_P (m x 4k), J_q (m x nq, zero))."""
+
+    def __init__(self, name, ev, pat, opts=None):
+        lay = ev.layout
+        dense = ca.Sparsity.dense
+        in_sp = [dense(4, lay.k), dense(lay.n_params, 1), dense(1, lay.n_logits)]
+        out_sp = [pat.jac, ca.Sparsity(lay.n_logits, lay.n_params)]
+        super().__init__(name, ev, pat, in_sp, out_sp, opts)
+
+    def eval_buffer(self, arg, res):
+        pts, q = self._pq(arg)
+        _, grads = self.ev.first(pts, q)
+        _write(res[0], grads.reshape(-1)[self.pat.jac_take])
+        return 0
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        child = _Hess(name, self.ev, self.pat, self._in_sp, opts)
+        self._children.append(child)
+        return child
+
+    def has_jac_sparsity(self, oind, iind):
+        return True
+
+    def get_jac_sparsity(self, oind, iind, symmetric):
+        if (oind, iind) == (0, 0):
+            return self.pat.hess
+        return ca.Sparsity(self._out_sp[oind].numel(), self._in_sp[iind].numel())
+
+
+class _WeightedHess(_Base):
+    """(P, q, a (m x 1), b (m x 1)) -> sum_j a_j g_j g_j' + b_j Hess(F_j), block-diagonal 4k x 4k."""
+
+    def __init__(self, name, ev, pat, opts=None):
+        lay = ev.layout
+        in_sp = [
+            ca.Sparsity.dense(4, lay.k),
+            ca.Sparsity.dense(lay.n_params, 1),
+            ca.Sparsity.dense(lay.n_logits, 1),
+            ca.Sparsity.dense(lay.n_logits, 1),
+        ]
+        super().__init__(name, ev, pat, in_sp, [pat.whess], opts)
+
+    def get_name_in(self, i):
+        return ("P", "q", "a", "b")[i]
+
+    def get_name_out(self, i):
+        return "hessian"
+
+    def eval_buffer(self, arg, res):
+        pts, q = self._pq(arg)
+        m = self.ev.layout.n_logits
+        h = self.ev.weighted_hessian(pts, q, _array(arg[2], (m,)), _array(arg[3], (m,)))
+        _write(res[0], h.reshape(-1)[self.pat.whess_take])
+        return 0
+
+
+class FactoredFieldFunction(_Base):
+    """``(P 4 x k, q) -> logits 1 x k (1 + M)`` (see the module docstring); ``field_hessian`` attribute."""
+
+    def __init__(self, name: str, ev: FactoredEvaluator, opts=None):
+        lay = ev.layout
+        pat = _patterns(lay)
+        in_sp = [ca.Sparsity.dense(4, lay.k), ca.Sparsity.dense(lay.n_params, 1)]
+        super().__init__(name, ev, pat, in_sp, [ca.Sparsity.dense(1, lay.n_logits)], opts)
+        self.layout = lay
+        self.field_hessian = _WeightedHess(f"{name}_hessian", ev, pat)
+        self._children.append(self.field_hessian)
+
+    def get_name_in(self, i):
+        return ("P", "q")[i]
+
+    def get_name_out(self, i):
+        return "logits"
+
+    def eval_buffer(self, arg, res):
+        pts, q = self._pq(arg)
+        _write(res[0], self.ev.value(pts, q))
+        return 0
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        child = _Jac(name, self.ev, self.pat, opts)
+        self._children.append(child)
+        return child
+
+    def has_jac_sparsity(self, oind, iind):
+        return True
+
+    def get_jac_sparsity(self, oind, iind, symmetric):
+        return self.pat.jac if iind == 0 else ca.Sparsity(self.ev.layout.n_logits, self.nq)
+
+
+def factored_to_casadi(map_model, pair_model, layout: FactoredLayout, name: str = "factored_field"):
+    """The factored field function of a map field (3 inputs) and a pair field (7 inputs, its sizes
+    treated as constants) for ``layout``: a :class:`FactoredFieldFunction` (a ``casadi.Function``),
+    pinned for the life of the process. A snapshot of both models' weights (later training does not
+    change it). ``pair_model`` may be None when ``layout.n_slots == 0``."""
+    map_ff = freeze(map_model)
+    pair_ff = freeze(pair_model, None, 3) if layout.n_slots else None
+    fun = FactoredFieldFunction(name, FactoredEvaluator(map_ff, pair_ff, layout))
+    _pin(fun)
+    return fun
