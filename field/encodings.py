@@ -570,27 +570,30 @@ class _FrozenGrid(FrozenEncoding):
 
     def encode(self, x, with_jac):
         ctrl, sx, sy, in_x, in_y = self._gather(x)
+        k, c = x.shape[0], self.grid.shape[1]
+        ctrl = ctrl.reshape(k, 16, c)
         wx, dwx, d2wx = _bspline_weights(sx)
         wy, dwy, d2wy = _bspline_weights(sy)
-        g = np.einsum("ka,kb,kabc->kc", wx, wy, ctrl)
         ht = x[:, 2:3] * self.mult
         cos_h, sin_h = np.cos(ht), np.sin(ht)
-        z = np.concatenate([g, cos_h, sin_h], axis=1)
         if not with_jac:
-            return z, None, None
+            g = ((wx[:, :, None] * wy[:, None, :]).reshape(k, 1, 16) @ ctrl)[:, 0, :]
+            return np.concatenate([g, cos_h, sin_h], axis=1), None, None
+        # the value and its five derivatives as one batched product of the tensor-product weights
+        # (K, 6, 16) with the cell's control points (K, 16, C); separate einsums cost 6x more
+        ax = np.stack([wx, dwx, wx, d2wx, dwx, wx], axis=1)  # (K, 6, 4)
+        ay = np.stack([wy, wy, dwy, wy, dwy, d2wy], axis=1)
+        weights = (ax[..., :, None] * ay[..., None, :]).reshape(k, 6, 16)
+        g, gx, gy, hxx, hxy, hyy = np.moveaxis(weights @ ctrl, 1, 0)
+        z = np.concatenate([g, cos_h, sin_h], axis=1)
         # d/dx = (1 / h) d/ds inside the bounds, 0 outside (clamped)
-        fx, fy = in_x / self.h, in_y / self.h
-        gx = np.einsum("ka,kb,kabc->kc", dwx, wy, ctrl) * fx[:, None]
-        gy = np.einsum("ka,kb,kabc->kc", wx, dwy, ctrl) * fy[:, None]
-        c, nh = self.grid.shape[1], self.mult.size
-        tz = np.zeros((x.shape[0], 3, z.shape[1]))
-        tz[:, 0, :c], tz[:, 1, :c] = gx, gy
+        fx, fy = (in_x / self.h)[:, None], (in_y / self.h)[:, None]
+        nh = self.mult.size
+        tz = np.zeros((k, 3, z.shape[1]))
+        tz[:, 0, :c], tz[:, 1, :c] = gx * fx, gy * fy
         tz[:, 2, c : c + nh] = -self.mult * sin_h
         tz[:, 2, c + nh :] = self.mult * cos_h
-        hxx = np.einsum("ka,kb,kabc->kc", d2wx, wy, ctrl) * (fx * fx)[:, None]
-        hxy = np.einsum("ka,kb,kabc->kc", dwx, dwy, ctrl) * (fx * fy)[:, None]
-        hyy = np.einsum("ka,kb,kabc->kc", wx, d2wy, ctrl) * (fy * fy)[:, None]
-        return z, tz, (hxx, hxy, hyy, cos_h, sin_h)
+        return z, tz, (hxx * (fx * fx), hxy * (fx * fy), hyy * (fy * fy), cos_h, sin_h)
 
     def curvature(self, dz, pieces):
         hxx, hxy, hyy, cos_h, sin_h = pieces

@@ -308,7 +308,7 @@ class FactoredEvaluator:
             hp = second_order(self.pair_ff, self._pair_fo).reshape(m, k, 3, 3)
             gp = self._pair_fo.grad.reshape(m, k, 3)
             ju = self._rel.ju
-            hv = np.einsum("mkav,mkab,mkbw->mkvw", ju, hp, ju)
+            hv = np.swapaxes(ju, -1, -2) @ (hp @ ju)  # Ju' Hp Ju (a 3-operand einsum: 10x slower)
             xt, yt, tt, xt2, yt2, tt2 = self._rel.d2
             g0, g1 = gp[..., 0], gp[..., 1]
             cross_x, cross_y = g0 * xt + g1 * xt2, g0 * yt + g1 * yt2
