@@ -58,9 +58,12 @@ class SpeedProfileConfig:
     paths, within [0.1, 0.5] s). state_budget: lattice states (arc length x speed) to aim for when
     dt is None. max_delay: the search gives up looking for a collision-free arrival this many seconds
     after the later of the desired-speed arrival and the goal window's end (s). comfort: cost
-    weight of (a / accel)^2 per second (s/s). collision_cost: cost per second in collision (s/s).
-    window_cost: cost per second outside the goal time window and per m/s outside the goal speed
-    window. sample_ds (m), sample_dt (s): the occupancy's sampling along the path and in time.
+    weight of (a / accel)^2 per second (s/s). collision_cost: cost per second in collision (s/s;
+    large enough that one step in collision outweighs any delay and margin cost: the least time in
+    collision comes first); margin_cost: per second closer than the margin (s/s: a strong
+    preference, traded against delay). window_cost: cost per second outside the goal time window
+    and per m/s outside the goal speed window. sample_ds (m), sample_dt (s): the occupancy's
+    sampling along the path and in time.
     """
 
     accel: float = 3.0
@@ -70,7 +73,8 @@ class SpeedProfileConfig:
     state_budget: int = 12_000
     max_delay: float = 30.0
     comfort: float = 0.1
-    collision_cost: float = 1000.0
+    collision_cost: float = 1e6
+    margin_cost: float = 100.0
     window_cost: float = 100.0
     sample_ds: float = 0.25
     sample_dt: float = 0.05
@@ -78,7 +82,7 @@ class SpeedProfileConfig:
     def __post_init__(self) -> None:
         for name in ("accel", "max_delay", "sample_ds", "sample_dt"):
             _check_number(name, getattr(self, name), positive=True)
-        for name in ("margin", "comfort", "collision_cost", "window_cost"):
+        for name in ("margin", "comfort", "collision_cost", "margin_cost", "window_cost"):
             _check_number(name, getattr(self, name), positive=False)
         if self.dt is not None:
             _check_number("dt", self.dt, positive=True)
@@ -172,8 +176,8 @@ def _samples_per_step(obs, dt: float, cfg: SpeedProfileConfig) -> int:
 
 
 def _obstacle_scenarios(scenario: Scenario, margin: float) -> list[Scenario]:
-    """One scenario per moving obstacle with only that obstacle, a grown ego and no static map: its
-    ``collision_mask`` is the exact test of the grown footprint against that obstacle alone."""
+    """One scenario per moving obstacle with only that obstacle, the ego grown by ``margin`` (m) and
+    no static map: its ``collision_mask`` is the exact test of that footprint against that obstacle."""
     ego = scenario.ego
     grown = replace(ego, length=ego.length + 2.0 * margin, width=ego.width + 2.0 * margin)
     pad = 2.0 * margin + 1.0
@@ -183,14 +187,28 @@ def _obstacle_scenarios(scenario: Scenario, margin: float) -> list[Scenario]:
     return [base.with_moving_obstacles((obs,)) for obs in scenario.moving_obstacles]
 
 
+class _Footprint:
+    """The ego footprint grown by ``margin`` (m) at the path samples: its discs and, per moving
+    obstacle, the scenario whose ``collision_mask`` tests it exactly."""
+
+    def __init__(self, scenario: Scenario, samples: _Samples, margin: float) -> None:
+        ego = scenario.ego
+        self.discs = _Discs(ego.length + 2 * margin, ego.width + 2 * margin)
+        self.cover, self.inner = self.discs.centres(samples.poses)
+        self.radius = 0.5 * math.hypot(self.discs.length, self.discs.width)
+        self.scenarios = _obstacle_scenarios(scenario, margin) if scenario.moving_obstacles else []
+
+
 class _Occupancy:
     """Blocked (step, segment) cells, computed in blocks of steps as the search advances.
 
-    ``counts(k)`` (n_seg + 1,) int: cumulative blocked segments of step k (index i + 1: segments
-    0..i), so a step touching segments a..b is blocked iff counts[b + 1] - counts[a] > 0; None when
-    no segment is blocked during step k. Each obstacle is sampled in time so that its footprint moves
-    at most ``sample_ds`` between samples, at least every ``sample_dt`` s and at most every step (a
-    standing car needs only the step boundaries).
+    Two layers when the margin is positive: the footprint grown by the margin (index 0, its cost
+    ``margin_cost``) and the true footprint (index 1, ``collision_cost``); one (the true footprint)
+    without a margin. ``counts(k)``: None when no cell of step k is blocked, else per layer None or
+    the (n_seg + 1,) cumulative blocked segments of step k (index i + 1: segments 0..i), so that a
+    step touching segments a..b is blocked iff counts[b + 1] - counts[a] > 0. Each obstacle is
+    sampled in time so that its footprint moves at most ``sample_ds`` between samples, at least every
+    ``sample_dt`` s and at most every step (a standing car needs only the step boundaries).
     """
 
     _CHUNK = 32  # path samples per bounding circle of the near filter
@@ -201,64 +219,62 @@ class _Occupancy:
         self.n_seg = path.n - 1
         self.lat = lat
         self.obstacles = scenario.moving_obstacles
-        self.scenarios = _obstacle_scenarios(scenario, cfg.margin) if self.obstacles else []
         self.per_step = [_samples_per_step(obs, lat.dt, cfg) for obs in self.obstacles]
-        ego = scenario.ego
-        self.ego_disc = _Discs(ego.length + 2 * cfg.margin, ego.width + 2 * cfg.margin)
-        self.ego_cover, self.ego_inner = self.ego_disc.centres(self.samples.poses)
-        self.ego_radius = 0.5 * math.hypot(ego.length + 2 * cfg.margin, ego.width + 2 * cfg.margin)
+        margins = (cfg.margin, 0.0) if cfg.margin > 0.0 else (0.0,)
+        self.layers = [_Footprint(scenario, self.samples, m) for m in margins]
+        self.weights = [cfg.margin_cost, cfg.collision_cost] if cfg.margin > 0.0 else [cfg.collision_cost]
         xy = self.samples.poses[:, :2]
         starts = np.arange(0, xy.shape[0], self._CHUNK)
         lo = np.minimum.reduceat(xy, starts, axis=0)
         hi = np.maximum.reduceat(xy, starts, axis=0)
         self.chunk_c = 0.5 * (lo + hi)
         self.chunk_r = 0.5 * np.hypot(*(hi - lo).T)
-        self.rows: list[np.ndarray] = []  # counts per computed step
-        self.any_blocked: list[bool] = []
+        self.rows: list[list[np.ndarray | None] | None] = []  # per computed step
         self.seconds = 0.0  # wall time spent here
-        self.n_tests = 0  # exact footprint tests made
+        self.n_tests = 0  # exact rectangle tests made
 
-    def counts(self, k: int) -> np.ndarray | None:
-        """Cumulative counts of step k, or None when no segment is blocked then."""
+    def counts(self, k: int) -> list[np.ndarray | None] | None:
+        """Per layer the cumulative counts of step k (None: nothing blocked), or None for all."""
         while k >= len(self.rows):
             self._extend(self._BLOCK)
-        return self.rows[k] if self.any_blocked[k] else None
+        return self.rows[k]
 
     def _extend(self, n_steps: int) -> None:
         t_start = time.perf_counter()
         k0 = len(self.rows)
-        blocked = np.zeros((n_steps, self.n_seg), dtype=bool)
+        blocked = np.zeros((len(self.layers), n_steps, self.n_seg), dtype=bool)
         smp = self.samples
-        for obs, sc, R in zip(self.obstacles, self.scenarios, self.per_step, strict=True):
+        for i, (obs, R) in enumerate(zip(self.obstacles, self.per_step, strict=True)):
             # time samples of steps k0 .. k0 + n_steps - 1, both ends of each step included
             tau = (k0 + np.arange(n_steps * R + 1) / R) * self.lat.dt
-            r, l = self._hits(obs, sc, tau)
-            # a time sample on a step boundary belongs to both steps, a station to both segments
-            edge = (r % R == 0) & (r > 0)
-            kk = np.concatenate([np.minimum(r // R, n_steps - 1), r[edge] // R - 1])
-            ll = np.concatenate([l, l[edge]])
-            blocked[kk, smp.seg[ll]] = True
-            sh = smp.shared[ll]
-            blocked[kk[sh], smp.seg[ll[sh]] - 1] = True
-        counts = np.concatenate([np.zeros((n_steps, 1), dtype=np.int32),
-                                 np.cumsum(blocked, axis=1, dtype=np.int32)], axis=1)
-        self.rows.extend(counts)
-        self.any_blocked.extend(blocked.any(axis=1).tolist())
+            pairs = self._near(obs, tau)
+            for layer, out in zip(self.layers, blocked, strict=True):
+                # the true footprint lies inside the grown one: it can only hit where that does
+                pairs = self._hits(layer, i, tau, *pairs)
+                r, l = pairs[0], pairs[1]
+                # a time sample on a step boundary belongs to both steps, a station to both segments
+                edge = (r % R == 0) & (r > 0)
+                kk = np.concatenate([np.minimum(r // R, n_steps - 1), r[edge] // R - 1])
+                ll = np.concatenate([l, l[edge]])
+                out[kk, smp.seg[ll]] = True
+                sh = smp.shared[ll]
+                out[kk[sh], smp.seg[ll[sh]] - 1] = True
+        counts = np.concatenate([np.zeros((len(self.layers), n_steps, 1), dtype=np.int32),
+                                 np.cumsum(blocked, axis=2, dtype=np.int32)], axis=2)
+        any_blocked = blocked.any(axis=2)
+        for k in range(n_steps):
+            row = [c[k] if b[k] else None for c, b in zip(counts, any_blocked, strict=True)]
+            self.rows.append(row if any(c is not None for c in row) else None)
         self.seconds += time.perf_counter() - t_start
 
-    def _hits(self, obs, sc: Scenario, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(time sample, path sample) index pairs where the grown ego overlaps the obstacle (exact).
-
-        Pairs whose centres are beyond reach cannot overlap; of the others, those whose covering
-        discs are all apart are free and those whose inscribed discs meet collide (both certain);
-        only the rest go to the exact rectangle test ``collision_mask``.
-        """
-        none = (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
+    def _near(self, obs, tau: np.ndarray):
+        """(time sample, path sample) index pairs (K,) where the obstacle exists and its centre is
+        within reach of the largest footprint's centre, and the obstacle's poses (K, 3) there."""
         r_live = np.flatnonzero(obs.exists_at(tau))
+        none = (np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros((0, 3)))
         if r_live.size == 0:
             return none
-        obs_disc = _Discs(obs.length, obs.width)
-        reach = self.ego_radius + 0.5 * math.hypot(obs.length, obs.width) + 1e-6
+        reach = self.layers[0].radius + 0.5 * math.hypot(obs.length, obs.width) + 1e-6
         q = obs.pose_at(tau[r_live])
         d = np.hypot(q[:, None, 0] - self.chunk_c[None, :, 0], q[:, None, 1] - self.chunk_c[None, :, 1])
         ri, ci = np.nonzero(d <= reach + self.chunk_r[None, :])
@@ -271,20 +287,28 @@ class _Occupancy:
         xy = self.samples.poses[l, :2]
         near = np.hypot(xy[:, 0] - q[r, 0], xy[:, 1] - q[r, 1]) <= reach
         r, l = r[near], l[near]
+        return r_live[r], l, q[r]
+
+    def _hits(self, layer: _Footprint, i: int, tau: np.ndarray, r: np.ndarray, l: np.ndarray,
+              q: np.ndarray):
+        """The pairs (r, l, q) of the input where the layer's footprint overlaps obstacle i (exact).
+
+        Pairs whose covering discs are all apart are free and those whose inscribed discs meet
+        collide (both certain); only the rest go to the exact rectangle test ``collision_mask``.
+        """
         if r.size == 0:
-            return none
+            return r, l, q
+        obs = self.obstacles[i]
+        obs_disc = _Discs(obs.length, obs.width)
         cover_o, inner_o = obs_disc.centres(q)
-        gap_cover = _pair_gap(self.ego_cover[l], cover_o[r]) - (self.ego_disc.cover_r + obs_disc.cover_r)
-        gap_inner = _pair_gap(self.ego_inner[l], inner_o[r]) - (self.ego_disc.inner_r + obs_disc.inner_r)
-        sure = gap_inner < 0.0
-        open_ = ~sure & ~(gap_cover > 0.0)
-        hit = sure
+        apart = _pair_gap(layer.cover[l], cover_o) > layer.discs.cover_r + obs_disc.cover_r
+        hit = _pair_gap(layer.inner[l], inner_o) < layer.discs.inner_r + obs_disc.inner_r
+        open_ = ~hit & ~apart
         if open_.any():
-            ro, lo = r[open_], l[open_]
-            hit = hit.copy()
-            hit[open_] = collision_mask(sc, np.column_stack([self.samples.poses[lo], tau[r_live[ro]]]))
+            poses = np.column_stack([self.samples.poses[l[open_]], tau[r[open_]]])
+            hit[open_] = collision_mask(layer.scenarios[i], poses)
             self.n_tests += int(open_.sum())
-        return r_live[r[hit]], l[hit]
+        return r[hit], l[hit], q[hit]
 
 
 @dataclass(frozen=True)
@@ -358,6 +382,16 @@ def _goal(scenario: Scenario) -> _Goal:
     return _Goal(window, target, region.speed)
 
 
+def _blocked_cost(counts, weights, seg_a, seg_b, dt: float):
+    """Collision cost (s) of steps over segments seg_a..seg_b (arrays): per layer its weight x dt
+    where any of those segments is blocked; 0 when ``counts`` is None (nothing blocked)."""
+    cost = 0.0
+    for cnt, w in zip(counts or (), weights, strict=False):
+        if cnt is not None:
+            cost = cost + (w * dt) * ((cnt[seg_b + 1] - cnt[seg_a]) > 0)
+    return cost
+
+
 @dataclass(frozen=True)
 class _Finish:
     """The best way to end the path within one step from each of K states: cost (K,), arrival
@@ -368,7 +402,7 @@ class _Finish:
     a: np.ndarray
 
 
-def _finish(s, v, t: float, counts, seg_s, lat: _Lattice, cfg: SpeedProfileConfig, goal: _Goal,
+def _finish(s, v, t: float, counts, weights, seg_s, lat: _Lattice, cfg: SpeedProfileConfig, goal: _Goal,
             n_seg: int) -> _Finish:
     """From arc lengths s (K,) < L and speeds v (K,) at time t: reach L within one step at a constant
     acceleration in [-accel, accel] keeping the speed in [0, v_max]; the arrival time as near the
@@ -400,8 +434,7 @@ def _finish(s, v, t: float, counts, seg_s, lat: _Lattice, cfg: SpeedProfileConfi
     a = 2.0 * (d - v * tau) / (tau * tau)
     cost = (goal.time_cost(t + tau, cfg.window_cost) + cfg.comfort * (a / A) ** 2 * tau
             + cfg.window_cost * np.maximum(speed_pen, 0.0))
-    if counts is not None:
-        cost = cost + cfg.collision_cost * dt * ((counts[n_seg] - counts[seg_s]) > 0)
+    cost = cost + _blocked_cost(counts, weights, seg_s, n_seg - 1, dt)
     return _Finish(np.where(ok, cost, np.inf), tau, a)
 
 
@@ -455,7 +488,7 @@ def _search(lat: _Lattice, occ: _Occupancy, stations: np.ndarray, cfg: SpeedProf
         if idx.size == 0:
             return
         m, j = fin_lo + idx // JJ, idx % JJ
-        fin = _finish(s_m[m], v_j[j], k * dt, occ.counts(k), seg_m[m], lat, cfg, goal, n_seg)
+        fin = _finish(s_m[m], v_j[j], k * dt, occ.counts(k), occ.weights, seg_m[m], lat, cfg, goal, n_seg)
         total = sub.ravel()[idx] + fin.cost
         i = int(np.argmin(total))
         if total[i] < best[0]:
@@ -470,8 +503,8 @@ def _search(lat: _Lattice, occ: _Occupancy, stations: np.ndarray, cfg: SpeedProf
         k, hi = 0, 0
     else:
         # the continuous start (0, v0): finish within the first step, or reach the lattice at k = 1
-        fin = _finish(np.array([0.0]), np.array([v0]), 0.0, occ.counts(0), np.array([0]), lat, cfg,
-                      goal, n_seg)
+        fin = _finish(np.array([0.0]), np.array([v0]), 0.0, occ.counts(0), occ.weights, np.array([0]), lat,
+                      cfg, goal, n_seg)
         if np.isfinite(fin.cost[0]):
             best = (float(fin.cost[0]), (0, -1, float(fin.tau[0]), float(fin.a[0])))
         j0 = math.floor(v0 / lat.dv + 1e-9)
@@ -483,17 +516,13 @@ def _search(lat: _Lattice, occ: _Occupancy, stations: np.ndarray, cfg: SpeedProf
             if m1 > M:
                 continue
             a = (j1 - j0 - f) * lat.dv / dt
-            c = cfg.comfort * (a / A) ** 2 * dt
-            if cnt is not None and cnt[seg_m[m1] + 1] - cnt[0] > 0:
-                c += cfg.collision_cost * dt
-            C[m1, j1] = c
+            C[m1, j1] = cfg.comfort * (a / A) ** 2 * dt + _blocked_cost(cnt, occ.weights, 0, seg_m[m1], dt)
             hi = max(hi, m1)
         first_piece = v0
         k = 1
     k_start = k
     back: list[np.ndarray] = []
     consider(k, C, hi)
-    penalty = cfg.collision_cost * dt
     nxt = np.full(sentinel + 1, np.inf)
     while k * dt < t_cap and goal.time_lower_bound(k * dt, cfg.window_cost) < best[0]:
         hi = min(M, hi + grow)
@@ -502,7 +531,7 @@ def _search(lat: _Lattice, occ: _Occupancy, stations: np.ndarray, cfg: SpeedProf
         for i in range(2 * q + 1):  # pull: the cheapest predecessor of every state in rows 0..hi
             c = buf[pred[i, : hi + 1]] + step_cost[i]
             if counts is not None:
-                c += penalty * ((counts[seg_b[: hi + 1] + 1] - counts[seg_a[i, : hi + 1]]) > 0)
+                c += _blocked_cost(counts, occ.weights, seg_a[i, : hi + 1], seg_b[: hi + 1], dt)
             if low is None:
                 low = c
             else:
@@ -614,7 +643,7 @@ def avoiding_profile(scenario: Scenario, path: Trajectory, config: SpeedProfileC
     t_search = time.perf_counter() - t0
     times = _station_times(pieces, stations)
     out = Trajectory(path.x, path.y, path.theta, times)
-    collision_s = _collision_time(pieces, occ, lat, stations)
+    blocked_s = _blocked_time(pieces, occ, lat, stations)
     t1 = time.perf_counter()
     first = _first_collision(scenario, out)
     t_verify = time.perf_counter() - t1
@@ -624,8 +653,9 @@ def avoiding_profile(scenario: Scenario, path: Trajectory, config: SpeedProfileC
         in_window = bool(goal.window[0] - 1e-3 <= arrival <= goal.window[1] + 1e-3)
     info = {
         "collision_free": first is None,
-        "margin_free": collision_s == 0.0,
-        "collision_s": collision_s,
+        "margin_free": blocked_s[0] == 0.0,
+        "collision_s": blocked_s[-1],
+        "margin_s": blocked_s[0],
         "arrival_s": arrival,
         "delay_s": arrival - nominal,
         "in_window": in_window,
@@ -653,19 +683,17 @@ def _config(config, options: dict) -> SpeedProfileConfig:
     return replace(config, **options) if options else config
 
 
-def _collision_time(pieces: _Pieces, occ: _Occupancy, lat: _Lattice, stations: np.ndarray) -> float:
-    """Seconds of the profile's steps that touch a blocked (step, segment) cell."""
+def _blocked_time(pieces: _Pieces, occ: _Occupancy, lat: _Lattice, stations: np.ndarray) -> list[float]:
+    """Per occupancy layer, the seconds of the profile's steps that touch a blocked cell."""
     n_seg = stations.size - 1
-    total = 0.0
+    total = [0.0] * len(occ.layers)
     for t, s, v, a, dur in zip(pieces.t, pieces.s, pieces.v, pieces.a, pieces.dur, strict=True):
-        k = int(round(t / lat.dt))
-        counts = occ.counts(k)
-        if counts is None:
-            continue
+        counts = occ.counts(int(round(t / lat.dt)))
         s_end = s + v * dur + 0.5 * a * dur * dur
         seg = np.clip(np.searchsorted(stations, [s, s_end], side="right") - 1, 0, n_seg - 1)
-        if counts[seg[1] + 1] - counts[seg[0]] > 0:
-            total += lat.dt
+        for i, cnt in enumerate(counts or ()):
+            if cnt is not None and cnt[seg[1] + 1] - cnt[seg[0]] > 0:
+                total[i] += lat.dt
     return total
 
 
@@ -686,8 +714,10 @@ def _first_collision(scenario: Scenario, traj: Trajectory) -> dict | None:
 def _message(info: dict, scenario: Scenario) -> str:
     if info["collision_free"]:
         msg = "collision-free along this path"
-    elif info["margin_free"]:
-        msg = "free of the grown footprint in the search's sampling, but the exact check collides"
+        if not info["margin_free"]:
+            msg += f" (closer than the margin for {info['margin_s']:.2f} s: no profile keeps it)"
+    elif info["collision_s"] == 0.0:
+        msg = "free in the search's sampling, but the exact check collides"
     else:
         msg = (f"no collision-free profile along this path (least time in collision: "
                f"{info['collision_s']:.2f} s): the path itself must change")
