@@ -217,12 +217,19 @@ def closest_approach(scenario, traj: Trajectory) -> tuple[float, float]:
     return float(dense.t[i]), float(moving[i])
 
 
+def field_inputs(field) -> int:
+    """How many pose columns a field takes: 4 (x, y, theta, t) or 3 (a static map field)."""
+    encoding = getattr(field, "encoding", None)
+    return int(getattr(encoding, "n_in", 4))
+
+
 def field_probability(field, xs: np.ndarray, ys: np.ndarray, theta: float, t: float) -> np.ndarray:
-    """sigmoid(F(x, y, theta, t)) on the grid ``ys`` x ``xs`` -> (len(ys), len(xs))."""
+    """sigmoid(F(x, y, theta[, t])) on the grid ``ys`` x ``xs`` -> (len(ys), len(xs))."""
     import torch
 
     gx, gy = np.meshgrid(xs, ys)
     poses = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, theta), np.full(gx.size, t)], axis=1)
+    poses = poses[:, : field_inputs(field)]
     dtype = next(field.parameters()).dtype
     with torch.no_grad():
         logits = field(torch.as_tensor(poses, dtype=dtype))
@@ -255,9 +262,10 @@ def plot_field_slice(scenario, record: Record, field, path: Path, t: float | Non
     xs = np.linspace(xmin, xmax, resolution)
     ys = np.linspace(ymin, ymax, max(20, int(round(resolution * aspect))))
     prob = field_probability(field, xs, ys, heading, t_star)
+    static = field_inputs(field) == 3  # the factored model's map field: the static map only
     gx, gy = np.meshgrid(xs, ys)
     grid = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, heading), np.full(gx.size, t_star)], axis=1)
-    truth = collision_mask(scenario, grid).reshape(gx.shape)
+    truth = collision_mask(scenario, grid, include_moving=not static).reshape(gx.shape)
     agree = float(np.mean((prob > 0.5) == truth))
 
     fig, ax = plt.subplots(figsize=(7.5, 6.2 * aspect + 1.2), layout="constrained")
@@ -280,8 +288,9 @@ def plot_field_slice(scenario, record: Record, field, path: Path, t: float | Non
     ax.set_ylabel("y (m)")
     fig.colorbar(im, ax=ax, shrink=0.8, label="sigmoid(F): predicted collision probability")
     when = f"closest approach to the moving car ({clear:.1f} m)" if math.isfinite(clear) else "chosen time"
+    what = "Map field (static map; the cars are the pair field's)" if static else "Field"
     ax.set_title(
-        f"Field of {record['method']} (seed {record['seed']}) at t = {t_star:.1f} s, heading "
+        f"{what} of {record['method']} (seed {record['seed']}) at t = {t_star:.1f} s, heading "
         f"{int(round(math.degrees(heading)))} deg\n({when})\n"
         f"cyan: exact collision boundary of the ego centre; white: obstacles; green: path and ego\n"
         f"field (p > 0.5) agrees with the exact geometry on {agree:.1%} of the grid",

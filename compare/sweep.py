@@ -157,13 +157,15 @@ def _dask_worker() -> str | None:
 
 
 def field_to_bytes(model: Any) -> bytes | None:
-    """The field as bytes (``field.save_field``'s format), or None when it cannot be saved."""
+    """The field as bytes (``field.save_field``'s format for the per-plan field, ``field.network``'s for a
+    reusable one such as the factored model's map field), or None when it cannot be saved."""
     from field import save_field
+    from field.network import FieldNetwork, save_network
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "field.pt"
         try:
-            save_field(model, path)
+            (save_network if isinstance(model, FieldNetwork) else save_field)(model, path)
         except Exception:  # noqa: BLE001 - a figure is not worth failing a run for
             return None
         return path.read_bytes()
@@ -172,11 +174,17 @@ def field_to_bytes(model: Any) -> bytes | None:
 def field_from_bytes(blob: bytes) -> Any:
     """The field back from :func:`field_to_bytes`."""
     from field import load_field
+    from field.map_field import MapField
+    from field.network import load_network
+    from field.pair import PairField
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "field.pt"
         path.write_bytes(blob)
-        return load_field(path)
+        try:
+            return load_field(path)
+        except (ValueError, KeyError):
+            return load_network(path, {"MapField": MapField, "PairField": PairField})[0]
 
 
 def _mark(outcome: Outcome, jobs_on_host: int) -> Outcome:

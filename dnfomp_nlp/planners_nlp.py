@@ -116,14 +116,16 @@ FIELD_MODELS = ("factored", "scenario")
 class NlpPlanConfig:
     """Everything an NLP planner reads but its solver.
 
-    field_model: where the collision term comes from (``dnfomp_nlp.collision_models``): "scenario",
-    the paper's per-plan field F(x, y, theta, t) trained on this scenario (``field``, ``train``), or
-    "factored", the cached map field and the shipped pair field (``factored``), nothing trained per
-    plan. nlp: how the problem is posed; loop: the rounds; weights: the loss weights (Table I; the
+    field_model: where the collision term comes from (``dnfomp_nlp.collision_models``): "factored"
+    (default), the cached map field and the shipped pair field (``factored``), nothing trained per plan
+    once a map's field exists; or "scenario", the paper's per-plan field F(x, y, theta, t) trained on
+    this scenario (``field``, ``train``), the faithful mode. Measured (scripts/bench_robustness.py,
+    random_city seeds 0-9 and the 7 traffic cases, ipopt): factored 10/10 and 5/7 solved, scenario
+    4/10 and 5/7 (its per-plan field errs by decimetres at street corners). nlp: how the problem is posed; loop: the rounds; weights: the loss weights (Table I; the
     sensitivity study varies them).
     """
 
-    field_model: str = "scenario"
+    field_model: str = "factored"
     field: FieldConfig = NLP_FIELD
     train: TrainConfig = TrainConfig()
     factored: FactoredConfig = FactoredConfig()

@@ -188,7 +188,10 @@ def test_sigint_during_the_ipopt_solve_stops_it_and_records_the_run(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("phase, method, extra", [
     ("field.training:FieldTrainer.train_to_accuracy", "ipopt",
-     ["--set", "ipopt.target_accuracy=0.9999", "--set", "ipopt.train_max_steps=100000"]),
+     ["--set", "ipopt.field_model=scenario", "--set", "ipopt.target_accuracy=0.9999",
+      "--set", "ipopt.train_max_steps=100000"]),
+    # the factored model's one-off map field (a step count no cached field has: it trains)
+    ("field.map_field:train_map_field", "ipopt", ["--set", "ipopt.factored.map.steps=1000000"]),
     ("formulations.sqp_osqp:solve", "sqp_osqp", ["--set", "sqp_osqp.max_iter=100000",
                                                   "--set", "sqp_osqp.tol_stationarity=1e-15"]),
     ("dnfomp_nlp.planners_adam:solve", "adam", ["--set", "adam.iterations=100000"]),

@@ -47,7 +47,9 @@ def scenario():
 
 @pytest.fixture(scope="module")
 def nlp_plans(scenario):
-    return {m: plan(scenario, m, seed=0, n_poses=30) for m in ("ipopt", "sqp_osqp")}
+    # the per-scenario field: one NLP for both solvers (the factored model adapts its map offset per
+    # round, so the two solvers can end on different rounds' NLPs); the factored model is tested below
+    return {m: plan(scenario, m, seed=0, n_poses=30, field_model="scenario") for m in ("ipopt", "sqp_osqp")}
 
 
 def test_the_initial_path_collides_with_the_car(scenario):

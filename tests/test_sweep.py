@@ -72,7 +72,10 @@ def test_a_dask_local_cluster_sweep_gives_the_serial_records(tmp_path):
 @pytest.mark.slow
 def test_four_worker_processes_give_the_serial_trajectories(tmp_path):
     """The target: 3 scenarios x 2 methods x 2 seeds on 4 processes, the same records as serially."""
-    argv = ["--scenario", "all", "--methods", "adam,ipopt", "--seeds", "2", "--set", "ipopt.n_rounds=2"]
+    # the per-plan scenario field: three maps' one-off map fields (about 40 s each) are not what this
+    # tests; the default factored model goes through workers in the Dask test above
+    argv = ["--scenario", "all", "--methods", "adam,ipopt", "--seeds", "2", "--set", "ipopt.n_rounds=2",
+            "--set", "ipopt.field_model=scenario"]
     serial, parallel = _sweep(tmp_path, "serial", *argv), _sweep(tmp_path, "jobs4", *argv, "--jobs", "4")
     names = sorted(p.name for p in serial.iterdir())
     assert names == ["crossing", "downtown", "overpass"]
