@@ -33,6 +33,11 @@ class Activation:
     casadi_fn: Callable[[ca.MX], ca.MX]
     zero_curvature: bool  # True when d2 == 0 everywhere: the fast Hessian skips the second-order pass
 
+    def __reduce__(self):
+        # the three implementations are closures; an activation pickles as its name (a trained
+        # network inside a pickled plan result or a worker's job comes back with the same functions)
+        return _from_name, (self.name,)
+
 
 def _relu_derivs(a, order=2):
     if order == 0:
@@ -77,6 +82,11 @@ def _softplus_casadi_beta(beta: float):
     return casadi_fn
 
 
+def _num(x: float) -> str:
+    """``x`` short (``5``, ``0.25``) where that is exact, else in full: names rebuild the activation."""
+    return f"{x:g}" if float(f"{x:g}") == x else repr(x)
+
+
 def softplus_activation(beta: float, name: str | None = None) -> Activation:
     """Softplus ``log(1 + exp(beta a)) / beta`` (beta in 1 / units of the pre-activation ``a``).
 
@@ -86,7 +96,7 @@ def softplus_activation(beta: float, name: str | None = None) -> Activation:
     if not (np.isfinite(beta) and beta > 0):
         raise ValueError(f"softplus beta must be finite and > 0, got {beta!r}")
     return Activation(
-        name if name is not None else f"softplus(beta={beta:g})",
+        name if name is not None else f"softplus(beta={_num(beta)})",
         # threshold 80 (in beta * a) instead of torch's 20: above it torch returns a itself, whose
         # derivatives (1, 0) differ from the exact ones by exp(-20) ~ 2e-9, which a trained network
         # with large weights amplified to 3e-4 in its Hessian; exp(-80) is below float64's resolution
@@ -113,7 +123,7 @@ def smoothed(act: Activation, smooth_relu: float | bool | None) -> Activation:
     beta = SMOOTH_RELU_BETA if smooth_relu is True else float(smooth_relu)
     if act.name != "relu":
         raise ValueError(f"smooth_relu applies to ReLU networks only; this one uses {act.name!r}")
-    return softplus_activation(beta, name=f"relu~softplus(beta={beta:g})")
+    return softplus_activation(beta, name=f"relu~softplus(beta={_num(beta)})")
 
 
 def _tanh_derivs(a, order=2):
@@ -157,3 +167,14 @@ def get_activation(name: str) -> Activation:
         return ACTIVATIONS[name]
     except KeyError:
         raise ValueError(f"unknown activation {name!r}; choose one of {sorted(ACTIVATIONS)}") from None
+
+
+def _from_name(name: str) -> Activation:
+    """The activation called ``name``: a registered one, ``softplus(beta=B)`` or
+    ``relu~softplus(beta=B)`` (the names :func:`softplus_activation` and :func:`smoothed` give)."""
+    if name in ACTIVATIONS:
+        return ACTIVATIONS[name]
+    for prefix in ("softplus(beta=", "relu~softplus(beta="):
+        if name.startswith(prefix) and name.endswith(")"):
+            return softplus_activation(float(name[len(prefix) : -1]), name=name)
+    raise ValueError(f"cannot rebuild activation {name!r}")

@@ -118,6 +118,22 @@ def test_activation_derivatives_match_autograd(name):
     assert none1 is None and none2 is None
 
 
+@pytest.mark.parametrize("beta", [1.0, 5.0, 1.2345678901])
+def test_activations_and_a_softplus_network_pickle(beta):
+    import pickle
+
+    from field.activations import smoothed, softplus_activation
+
+    a = np.linspace(-3, 3, 13)
+    for act in (softplus_activation(beta), smoothed(ACTIVATIONS["relu"], beta), *ACTIVATIONS.values()):
+        again = pickle.loads(pickle.dumps(act))
+        assert again.name == act.name
+        np.testing.assert_array_equal(again.derivs(a)[1], act.derivs(a)[1])
+    net = field.CollisionField(activation="softplus")
+    p = torch.rand(5, 4)
+    assert torch.equal(pickle.loads(pickle.dumps(net))(p), net(p))
+
+
 def test_set_torch_threads():
     before = torch.get_num_threads()
     field.set_torch_threads(1)
