@@ -24,6 +24,7 @@ from dnfomp_nlp.initial_path import initial_trajectory, time_profile
 from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
+from dnfomp_nlp.speed_profile import avoiding_profile
 from dnfomp_nlp.trajectory import Trajectory
 from formulations import interrupt
 from formulations.problem import residuals
@@ -172,15 +173,27 @@ def _check_args(scenario: Any, seed: Any, n_poses: Any, initial: Any) -> Scenari
     return check_scenario(scenario)
 
 
-def initial_path(scenario: Scenario, n_poses: int) -> Trajectory:
+def initial_path(scenario: Scenario, n_poses: int, avoid_moving: bool = True) -> Trajectory:
     """The start trajectory every method begins from: the heading-aware, curvature-feasible path of
     ``dnfomp_nlp.initial_path`` (forward only), timed for the scenario (its recorded start speed, its
-    goal time window). Raises NoPathError when none exists."""
+    goal time window). Raises NoPathError when none exists.
+
+    avoid_moving: with moving obstacles, time the path with ``speed_profile.avoiding_profile`` (wait
+    behind, follow or let pass the cars along this path) when that makes it collision-free, else
+    keep the desired-speed timing: where no timing avoids them the path itself must change (a car
+    from behind, a stalled car), and a profile that only shortens the time in collision (braking
+    hard in front of a faster car) is a worse start for the NLP than the neutral one. The poses are
+    the same either way; only their times differ."""
     try:
         path = initial_trajectory(scenario, n_poses=n_poses)
     except ValueError as err:
         raise NoPathError(str(err)) from None
-    return retimed(into_goal_box(path, scenario), scenario)
+    path = into_goal_box(path, scenario)
+    if avoid_moving and scenario.moving_obstacles:
+        timed, info = avoiding_profile(scenario, path, accel=INITIAL_ACCEL)
+        if info["collision_free"]:
+            return timed
+    return retimed(path, scenario)
 
 
 def into_goal_box(path: Trajectory, scenario: Scenario) -> Trajectory:
