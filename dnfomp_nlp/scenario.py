@@ -103,7 +103,8 @@ class EgoSpec:
     rear axle, the reference point of the kinematic single-track model, sits behind the footprint
     centre; the non-holonomic constraint holds there. 0 is the paper's model (the footprint centre
     moves along its heading). max_steering_rate (rad/s): bound on the steering angle's rate, or None
-    (unbounded, the paper). vehicle_type: the CommonRoad vehicle type id the parameters come from
+    (unbounded, the paper). max_lateral_accel (m/s^2): bound on the lateral acceleration kappa v^2,
+    or None (unbounded, the paper). vehicle_type: the CommonRoad vehicle type id the parameters come from
     (1 Ford Escort, 2 BMW 320i, 3 VW Vanagon), or None.
     """
 
@@ -114,6 +115,7 @@ class EgoSpec:
     desired_speed: float = 40.0 / 3.6
     rear_axle: float = 0.0
     max_steering_rate: float | None = None
+    max_lateral_accel: float | None = None
     vehicle_type: int | None = None
 
     def __post_init__(self) -> None:
@@ -129,6 +131,10 @@ class EgoSpec:
         if self.max_steering_rate is not None:
             object.__setattr__(
                 self, "max_steering_rate", _positive("ego.max_steering_rate", self.max_steering_rate)
+            )
+        if self.max_lateral_accel is not None:
+            object.__setattr__(
+                self, "max_lateral_accel", _positive("ego.max_lateral_accel", self.max_lateral_accel)
             )
         if self.vehicle_type is not None and (
             not isinstance(self.vehicle_type, (int, np.integer)) or isinstance(self.vehicle_type, bool)
@@ -601,5 +607,6 @@ def problem_from_scenario(
         speed_window=region.speed,
         rear_axle=ego.rear_axle,
         max_curvature_rate=ego.max_curvature_rate,
+        max_lateral_accel=ego.max_lateral_accel,
         t0=t0,
     )

@@ -120,6 +120,7 @@ def structure(problem: Problem) -> tuple:
         problem.max_curvature,
         problem.rear_axle,
         problem.max_curvature_rate is not None,
+        problem.max_lateral_accel is not None,
     )
 
 
@@ -175,6 +176,7 @@ def _bounds(problem: Problem, part: AnalyticPart) -> tuple[np.ndarray, np.ndarra
         "dt": (config.dt_min, inf),
         "acceleration": (-a if a else -inf, a if a else inf),
         "curvature_rate": (-(problem.max_curvature_rate or inf), problem.max_curvature_rate or inf),
+        "lateral_acceleration": (-(problem.max_lateral_accel or inf), problem.max_lateral_accel or inf),
         "start_speed": (-inf if free_start else 0.0, inf),
         "goal": None,
         "goal_speed": (-inf if speeds is None else 0.0, inf),
@@ -378,7 +380,7 @@ def _field_points(x, y, th, t, t0, config: NlpConfig) -> ca.SX:
 
 def _constraint_blocks(struct: tuple, config: NlpConfig, x, y, th, t, p) -> list[tuple[str, ca.SX]]:
     """(name, expression) of every analytic constraint block, in order (bounds: ``_bounds``)."""
-    _, speed, kappa, rear, has_rate = struct
+    _, speed, kappa, rear, has_rate, has_lateral = struct
     xr, yr = terms.reference_point(CASADI, x, y, th, rear)
     if config.velocity == "equality":
         vel = terms.velocity_residual(CASADI, xr, yr, th, t, speed, config.angle_in_norm)
@@ -395,6 +397,8 @@ def _constraint_blocks(struct: tuple, config: NlpConfig, x, y, th, t, p) -> list
         blocks.append(("acceleration", terms.longitudinal_acceleration(CASADI, xr, yr, t)))
     if has_rate:
         blocks.append(("curvature_rate", terms.curvature_rate(CASADI, xr, yr, th, t)))
+    if has_lateral:
+        blocks.append(("lateral_acceleration", terms.lateral_acceleration(CASADI, xr, yr, th, t)))
     # the first segment starts at the recorded speed v0 and changes within the acceleration bound:
     # | |dp_0| - v0 dt_0 | <= a dt_0^2 / 2 (an equality |dp_0| = v0 dt_0 without a bound)
     step = terms.step_length(CASADI, xr, yr)

@@ -35,6 +35,7 @@ class Problem:
     rear_axle: m from the footprint centre back to the point that moves along the heading (the rear
     axle of the kinematic single-track model; 0: the centre, the paper). max_curvature_rate: bound on
     the path curvature's rate, 1/(m s) (steering-rate limit / wheelbase; None: none).
+    max_lateral_accel: bound on |kappa v^2| per segment, m/s^2 (the tyres' friction; None: none).
     """
 
     start: tuple[float, float, float]
@@ -49,6 +50,7 @@ class Problem:
     speed_window: tuple[float, float] | None = None
     rear_axle: float = 0.0
     max_curvature_rate: float | None = None
+    max_lateral_accel: float | None = None
     t0: float = 0.0
 
     def __post_init__(self) -> None:
@@ -73,6 +75,12 @@ class Problem:
         object.__setattr__(self, "speed_window", _window("speed_window", self.speed_window))
         if not (np.isfinite(self.rear_axle) and self.rear_axle >= 0):
             raise ValueError(f"rear_axle must be >= 0 m, got {self.rear_axle}")
+        if self.max_lateral_accel is not None and not (
+            np.isfinite(self.max_lateral_accel) and self.max_lateral_accel > 0
+        ):
+            raise ValueError(
+                f"max_lateral_accel must be positive (m/s^2) or None, got {self.max_lateral_accel}"
+            )
         if self.max_curvature_rate is not None and not (self.max_curvature_rate > 0):
             raise ValueError(f"max_curvature_rate must be positive or None, got {self.max_curvature_rate}")
         if not np.isfinite(self.t0):

@@ -126,6 +126,16 @@ def curvature_rate(ops: Ops, x: Vec, y: Vec, theta: Vec, t: Vec) -> Vec:
     return diff(segment_curvature(ops, x, y, theta)) / ((dt[1:] + dt[:-1]) / 2)
 
 
+def lateral_acceleration(ops: Ops, x: Vec, y: Vec, theta: Vec, t: Vec) -> Vec:
+    """kappa_i v_i^2 (m/s^2) per segment, (N - 1,): the arc's curvature times the squared mean speed.
+
+    A car on a circle of radius r at speed v accelerates v^2 / r towards the centre; the kinematic
+    single-track model's friction circle (CommonRoad's KS check) bounds it.
+    """
+    chord2 = diff(x) ** 2 + diff(y) ** 2
+    return segment_curvature(ops, x, y, theta) * chord2 / diff(t) ** 2
+
+
 def curvature_margin(ops: Ops, x: Vec, y: Vec, theta: Vec, max_curvature: float) -> Vec:
     """(dx^2 + dy^2)/4 - R^2 sin^2(dtheta/2) (m^2), R = 1/max_curvature; >= 0 within the steering limit.
 

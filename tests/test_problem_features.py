@@ -90,3 +90,20 @@ def test_rear_axle_kinematics_and_the_curvature_rate_bound():
     assert np.max(np.abs(terms.nonholonomic_residual(NUMPY, x, y, th))) > 1e-3
     xr, yr = terms.reference_point(NUMPY, x, y, th, 1.4)
     assert np.max(np.abs(terms.curvature_rate(NUMPY, xr, yr, th, t))) <= rate + 1e-6
+
+
+def test_lateral_acceleration_is_v2_over_r_on_a_circle_and_the_nlp_holds_its_bound():
+    # 20 poses on a circle of radius 25 m driven at 10 m/s: kappa v^2 = 4 m/s^2 (chord effects ~1e-3)
+    phi = np.linspace(0.0, 1.0, 20)
+    x, y, th = 25.0 * np.sin(phi), 25.0 * (1 - np.cos(phi)), phi
+    t = 25.0 * phi / 10.0
+    np.testing.assert_allclose(terms.lateral_acceleration(NUMPY, x, y, th, t), 4.0, rtol=2e-3)
+    # the conftest swerve around the crossing disc: free, then bounded to a third of its peak
+    free_nlp, free = _solve(ROAD)
+    peak = np.max(np.abs(terms.lateral_acceleration(NUMPY, *free.poses.T)))
+    bound = peak / 3.0
+    nlp, res = _solve(dataclasses.replace(ROAD, max_lateral_accel=bound))
+    assert "lateral_acceleration" in nlp.g_slices and "lateral_acceleration" not in free_nlp.g_slices
+    assert np.max(np.abs(terms.lateral_acceleration(NUMPY, *res.poses.T))) <= bound * (1 + 1e-6)
+    with pytest.raises(ValueError, match="max_lateral_accel"):
+        dataclasses.replace(ROAD, max_lateral_accel=-1.0)

@@ -61,12 +61,19 @@ def vehicle_parameters(vehicle_type: int = DEFAULT_VEHICLE_TYPE):
     return make()
 
 
+#: share of the friction circle's radius a_max the plan may use laterally (see ``ego_spec``)
+LATERAL_SHARE = 0.9
+
+
 def ego_spec(vehicle_type: int = DEFAULT_VEHICLE_TYPE, desired_speed: float = 40.0 / 3.6) -> EgoSpec:
     """EgoSpec of a CommonRoad vehicle type (1 Ford Escort, 2 BMW 320i, 3 VW Vanagon).
 
     length, width = l, w; wheelbase = a + b; max_curvature = tan(max steering angle) / wheelbase;
     rear_axle = b (the KS reference point behind the footprint centre, module docstring);
-    max_steering_rate = the steering rate bound (rad/s); desired_speed as given (m/s).
+    max_steering_rate = the steering rate bound (rad/s); max_lateral_accel = LATERAL_SHARE x the
+    friction circle's a_max (m/s^2; the rest is left to the longitudinal acceleration, which shares
+    the circle: at 0.9 a_max lateral, sqrt(1 - 0.81) a_max = 0.44 a_max remains, 5 m/s^2 for the
+    BMW 320i, above the NLP's 3 m/s^2); desired_speed as given (m/s).
     """
     p = vehicle_parameters(vehicle_type)
     wheelbase = float(p.a + p.b)
@@ -79,5 +86,6 @@ def ego_spec(vehicle_type: int = DEFAULT_VEHICLE_TYPE, desired_speed: float = 40
         desired_speed=float(desired_speed),
         rear_axle=float(p.b),
         max_steering_rate=min(abs(float(p.steering.v_min)), abs(float(p.steering.v_max))),
+        max_lateral_accel=LATERAL_SHARE * float(p.longitudinal.a_max),
         vehicle_type=int(vehicle_type),
     )
