@@ -4,10 +4,10 @@
 states of CommonRoad's kinematic single-track model (KS) at the time steps k0, k0 + 1, ... that
 the drivability checker accepts as a feasible trajectory:
 
-- The grid: K = round(T / dt) steps for a plan of duration T; the plan is followed on the grid
-  with its time scaled by T / (K dt) (under half a step over the whole plan), so that the last
-  state is the plan's arrival, at a whole time step. Arrival windows whose ends are whole time steps
-  (CommonRoad's) stay satisfied.
+- The grid: K = ceil(T / dt) steps for a plan of duration T; the plan is followed on the grid at
+  its own times, and the last step continues its last segment (speed, heading) for the K dt - T
+  (< dt) s past its arrival, so that the last state is at a whole time step. Arrival windows whose
+  ends are whole time steps (CommonRoad's) stay satisfied.
 - The fit: a small CasADi/IPOPT problem over piecewise-constant inputs (steering rate, acceleration)
   per step, integrated like the checker integrates (the KS ODE of ``vehiclemodels`` with the input
   held over the step; here RK4 with ``RK4_SUBSTEPS`` sub-steps, then re-integrated with scipy's
@@ -175,11 +175,25 @@ def _goal_constraint(scenario, end: np.ndarray):
 
 
 def _grid_reference(trajectory: Trajectory, dt: float) -> tuple[int, np.ndarray]:
-    """(K, plan poses (K+1, 4) on the grid): the plan's time scaled onto K whole steps."""
+    """(K, plan poses (K+1, 4) on the grid): the plan at its own times k dt, K = ceil(T / dt).
+
+    The plan's clock is kept (scaling it onto round(T / dt) steps moved the car by up to half a
+    step against the moving cars: 0.9 m at 20 m/s, through a 0.4 m clearance); the last grid time
+    K dt >= T continues the plan's last segment at its speed and heading for the remaining
+    K dt - T < dt s (a whole-step window end that the plan meets, the last state meets too).
+    """
     duration = trajectory.duration
-    k = max(1, int(round(duration / dt)))
-    tau = trajectory.t[0] + np.linspace(0.0, duration, k + 1)
-    return k, trajectory.at(tau)
+    k = max(1, math.ceil(duration / dt - 1e-9))
+    tau = trajectory.t[0] + dt * np.arange(k + 1)
+    ref = trajectory.at(np.minimum(tau, trajectory.t[-1]))
+    extra = tau[-1] - trajectory.t[-1]
+    if extra > 0.0:
+        x, y, th, t = trajectory.poses[-2:].T
+        v = math.hypot(x[1] - x[0], y[1] - y[0]) / (t[1] - t[0])
+        ref[-1, 0] += v * extra * math.cos(th[1])
+        ref[-1, 1] += v * extra * math.sin(th[1])
+    ref[:, 3] = tau
+    return k, ref
 
 
 def _initial_guess(ref: np.ndarray, psi0: float, v0: float, lim: _Limits, dt: float) -> np.ndarray:
