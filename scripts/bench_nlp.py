@@ -4,12 +4,17 @@
     python scripts/bench_nlp.py --quick         # 1 seed, crossing only
     python scripts/bench_nlp.py --variants ipopt,adam --seeds 3 --json results/bench_nlp.json
 
-Variants: ``ipopt`` (the default NLP: tanh field), ``ipopt_relu`` (the paper's ReLU field in the same
-NLP), ``sqp_osqp`` (Gauss-Newton SQP with OSQP on the same NLP), ``adam`` (the paper's optimiser, 700
-iterations as the paper) and ``nfomp`` (static baseline). Every run starts from the same A* start,
-computed once per scenario; its time is added to every run's total, so "total" is the whole plan (A*,
-field training, NLP build, solve, exact verification). Before timing, one small plan per variant warms
-up torch and CasADi (the first plan in a process pays about 1 s of one-off initialisation).
+Variants: ``ipopt`` (the default NLP: the factored field, a map field trained once per map and cached
+plus the shipped pair field, nothing trained per plan), ``ipopt_scenario`` (the per-scenario field the
+paper trains, tanh, retrained every plan), ``ipopt_relu`` (the paper's ReLU field in the same NLP),
+``sqp_osqp`` (Gauss-Newton SQP with OSQP, default field), ``adam`` (the paper's optimiser, 700
+iterations as the paper) and ``nfomp`` (static baseline). Every run starts from the same default
+initial path (``planning.initial_path``: heading-aware Hybrid A*, timed around the moving cars),
+computed once per scenario; its time is added to every run's total, so "total" is the whole plan
+(initial path, field training, NLP build, solve, exact verification). The factored field's one-off
+map field (trained the first time a map is seen, then read from the cache) is not in "total": it is
+reported in its own column. Before timing, one small plan per variant warms up torch and CasADi (the
+first plan in a process pays about 1 s of one-off initialisation).
 
 Reported per (scenario, variant), medians with min-max over seeds: success (converged and collision-free
 by the exact geometry), total wall time, for adam also the time at which its first ground-truth check
@@ -28,15 +33,15 @@ from pathlib import Path
 
 import torch
 
-from dnfomp_nlp.astar import astar_trajectory
 from dnfomp_nlp.planners_nlp import resolve_warm
-from dnfomp_nlp.planning import plan, problem_from_scenario
+from dnfomp_nlp.planning import initial_path, plan, problem_from_scenario
 from dnfomp_nlp.scenario import load_scenario
 from formulations.problem import trajectory_cost
 
 VARIANTS: dict[str, tuple[str, dict]] = {
     "ipopt": ("ipopt", {}),
-    "ipopt_relu": ("ipopt", {"field.activation": "relu"}),
+    "ipopt_scenario": ("ipopt", {"field_model": "scenario"}),
+    "ipopt_relu": ("ipopt", {"field_model": "scenario", "field.activation": "relu"}),
     "sqp_osqp": ("sqp_osqp", {}),
     "adam": ("adam", {}),
     "nfomp": ("nfomp", {}),
@@ -85,6 +90,7 @@ def run_one(scenario, initial, astar_s: float, variant: str, seed: int, warm_res
         "field_s": r.timings.get("field_training", 0.0),
         "build_s": r.timings.get("build", 0.0),
         "solve_s": r.timings.get("solve", 0.0),
+        "map_field_s": r.timings.get("map_field_one_off", float("nan")),
         "duration_s": r.metrics["duration"],
     }
     if warm_resolve and method == "ipopt" and "warm_state" in r.extra:
@@ -108,8 +114,9 @@ def _warm_up(variants: list[str]) -> None:
 def _table(rows: list[dict], scenarios: list[str], variants: list[str]) -> list[str]:
     lines = [
         "| scenario | method | success | total s | adam: first free s | cost | max nh m | max speed excess m "
-        "| rounds | iterations | field s | build s | solve s | warm re-solve ms (solve ms), ok |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| rounds | iterations | field s | build s | solve s | one-off map field s "
+        "| warm re-solve ms (solve ms), ok |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sc in scenarios:
         for v in variants:
@@ -132,7 +139,8 @@ def _table(rows: list[dict], scenarios: list[str], variants: list[str]) -> list[
                 f"| {_stat([r['rounds'] for r in rs], '{:.0f}')} "
                 f"| {_stat([r['iterations'] for r in rs], '{:.0f}')} "
                 f"| {_stat([r['field_s'] for r in rs])} | {_stat([r['build_s'] for r in rs])} "
-                f"| {_stat([r['solve_s'] for r in rs])} | {warm_s} |"
+                f"| {_stat([r['solve_s'] for r in rs])} | {_stat([r['map_field_s'] for r in rs])} "
+                f"| {warm_s} |"
             )
     return lines
 
@@ -182,7 +190,7 @@ def main() -> None:
     for sc in scenarios:
         scenario = load_scenario(sc)
         t0 = time.perf_counter()
-        initial = astar_trajectory(scenario)
+        initial = initial_path(scenario, 100)
         astar_s = time.perf_counter() - t0
         for v in variants:
             for seed in seeds:
