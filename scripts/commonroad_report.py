@@ -6,8 +6,9 @@ Usage (from the repository root; needs ``pip install '.[commonroad]'``)::
     python scripts/commonroad_report.py --methods ipopt --seeds 0 --out results/commonroad
     python scripts/commonroad_report.py --scenarios my.xml --vehicle-type 1
 
-For each scenario file, method and seed: ``dnfomp_nlp.plan`` (A* start, the method, our exact
-verification), the export (``commonroad.ks_states``: KS states on the scenario's time grid from the
+For each scenario file, method and seed: ``dnfomp_nlp.plan`` (the default initial path, the method,
+our exact verification; its time without the one-off map field of the first plan on a map, which is
+a column of its own), the export (``commonroad.ks_states``: KS states on the scenario's time grid from the
 recorded initial state; a peer that returns its own CommonRoad states, e.g. ``reactive``, is
 exported with those), our exact verdict on the exported trajectory (``geometry.check_trajectory``
 of its footprint centres, 5x finer densified), a CommonRoad solution file (``write_solution``) and
@@ -64,6 +65,7 @@ COLUMNS = (
     "success",
     "status",
     "plan_s",
+    "map_field_one_off_s",
     "duration_s",
     "plan_collision_free",
     "exported_collision_free",
@@ -122,8 +124,11 @@ def run_one(row: dict, path: Path, scenario, info, method: str, seed: int, out: 
     ones; returns what the figure needs (exported centres, verdict)."""
     t0 = time.perf_counter()
     result = plan(scenario, method=method, seed=seed)
+    one_off = float(result.timings.get("map_field_one_off", 0.0))
     row.update(
-        plan_s=time.perf_counter() - t0,
+        # the first plan on a map trains its map field once (then cached): reported apart
+        plan_s=time.perf_counter() - t0 - one_off,
+        map_field_one_off_s=one_off,
         success=bool(result.success),
         status=result.status,
         duration_s=result.trajectory.duration,
@@ -204,7 +209,8 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
             rows.append(row)
             _journal(out, row)
             print(
-                f"  {method} seed {seed}: success={row['success']} plan {_num(row['plan_s'])} s, exported "
+                f"  {method} seed {seed}: {row['status']} plan {_num(row['plan_s'])} s "
+                f"(+ one-off map field {_num(row['map_field_one_off_s'])} s), exported "
                 f"free={row['exported_collision_free']}, CommonRoad: "
                 f"{'accepted' if row['cr_accepted'] is True else 'rejected ' + str(row['cr_failed'])} "
                 f"{row['error']}",
@@ -233,6 +239,10 @@ def summary_rows(rows: list[dict]) -> list[dict]:
                 "method": key[1],
                 "plan ok": f"{sum(bool(r['success']) for r in runs)}/{n}",
                 "median plan s": statistics.median(times) if times else math.nan,
+                "one-off map field s": max(
+                    [r["map_field_one_off_s"] for r in runs if isinstance(r["map_field_one_off_s"], float)],
+                    default=math.nan,
+                ),
                 "exported free (ours)": f"{sum(r['exported_collision_free'] is True for r in runs)}/{n}",
                 "CommonRoad accepted": f"{sum(r['cr_accepted'] is True for r in runs)}/{n}",
                 "failed parts": ", ".join(failed),

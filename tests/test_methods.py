@@ -52,12 +52,15 @@ def nlp_plans(scenario):
     return {m: plan(scenario, m, seed=0, n_poses=30, field_model="scenario") for m in ("ipopt", "sqp_osqp")}
 
 
-def test_the_initial_path_collides_with_the_car(scenario):
+def test_the_desired_speed_start_collides_with_the_car_and_the_default_start_waits(scenario):
     from dnfomp_nlp.geometry import check_trajectory
     from dnfomp_nlp.planning import initial_path
 
-    report = check_trajectory(scenario, initial_path(scenario, 30))
+    report = check_trajectory(scenario, initial_path(scenario, 30, avoid_moving=False))
     assert not report.collision_free and report.first_collision["what"] == "moving:0"
+    timed = initial_path(scenario, 30)  # the same poses, timed by speed_profile.avoiding_profile
+    assert check_trajectory(scenario, timed).collision_free
+    assert timed.duration > initial_path(scenario, 30, avoid_moving=False).duration
 
 
 @pytest.mark.slow
