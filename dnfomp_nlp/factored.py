@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from dnfomp_nlp.geometry import collision_mask, static_key
+from field.export import keep_alive
 
 #: parameters per obstacle slot after its sampled poses: length, width (m), existence start, end (s)
 _SLOT_TAIL = 4
@@ -352,7 +353,8 @@ def field_function(
             window = 1 / (1 + ca.exp(-b * (pts[3, :] - t0))) / (1 + ca.exp(-b * (t1 - pts[3, :])))
             gates.append(config.gate_depth * (1 - window))
         logits.append(pair_fn(ca.horzcat(*rel)) - ca.horzcat(*gates))
-    return ca.Function("factored_field", [pts, q], [ca.horzcat(*logits)], ["P", "q"], ["logits"])
+    fun = ca.Function("factored_field", [pts, q], [ca.horzcat(*logits)], ["P", "q"], ["logits"])
+    return keep_alive(fun, map_fn, pair_fn)  # the exports live as long as the composite
 
 
 def field_callback(

@@ -18,10 +18,14 @@ one column, and 4 reads d for a FieldNetwork:
   costs only the second-order pass. Being Python callbacks, the fast form works in MX graphs
   only (not SX, not ``expand``, code generation or serialisation); use the plain form there.
 
-CasADi keeps only a raw pointer to a Python callback, so a callback collected by Python while an
-NLP still uses it would crash the process. The fast form is therefore returned as the value
-callback itself (which holds its derivative callbacks) and is additionally pinned for the life of
-the process: the cost is one copy of the weights (about 0.3 MB for 3 x 128) per export.
+CasADi keeps only a raw pointer to a Python callback: a callback collected by Python while a
+function built from it is still used makes that function raise "Callback object has been
+deleted". Ownership is therefore explicit, and nothing lives longer than its owner: the fast form
+is returned as the value callback itself (which holds its derivative callbacks), or as an MX
+function of chunk callbacks that holds them (``_field_chunks``); whoever builds a function from an
+export keeps the export (``formulations.nlp.Nlp.field_fn``; :func:`keep_alive` for composites).
+An export is collected with its last owner (one copy of the weights, about 0.3 MB for 3 x 128;
+earlier every export was pinned for the life of the process, which leaked that much per plan).
 
 ``smooth_relu=beta`` exports a ReLU network with softplus of that beta in place of each ReLU (the
 torch model is unchanged; :func:`check_field_parity` with the same argument compares against a
@@ -31,7 +35,6 @@ torch copy with the same substitution).
 from __future__ import annotations
 
 import copy
-import ctypes
 from collections.abc import Callable
 
 import casadi as ca
@@ -233,9 +236,11 @@ class _FieldValue(_Base):
         return _jac_sparsity(self.k, self.d, self.m)
 
 
-def _pin(obj) -> None:
-    """Keep ``obj`` alive for the life of the process (CasADi holds only a raw pointer to it)."""
-    ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+def keep_alive(fun: ca.Function, *parts) -> ca.Function:
+    """``fun`` holding references to ``parts`` (the callbacks or exports it was built from), so that
+    they live as long as ``fun`` does (CasADi holds only raw pointers to Python callbacks)."""
+    fun._keep_alive = (*getattr(fun, "_keep_alive", ()), *parts)
+    return fun
 
 
 #: the fast form splits more than this many columns into chunks of at most this many (see to_casadi)
@@ -252,9 +257,7 @@ def _fast_function(
     if chunk is not None and (int(chunk) != chunk or chunk < 1):
         raise ValueError(f"chunk must be a positive number of columns or None, got {chunk!r}")
     if chunk is None or k <= chunk:
-        cb = _FieldValue(name, CachedEvaluator(ff), k, smooth_relu=smooth_relu)
-        _pin(cb)
-        return cb
+        return _FieldValue(name, CachedEvaluator(ff), k, smooth_relu=smooth_relu)
     # CasADi's bookkeeping of the Jacobian-of-Jacobian grows with k^2 d (the (k dk) x dk layout):
     # for the pair field at k = 1000 it took 26 of the Hessian's 47 ms; chunks of 250 took 9.5 ms
     edges = list(range(0, k, chunk)) + [k]

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from field.export import _pin
 from field.kernels import FrozenNetwork, first_order, forward, freeze, second_order
 
 #: parameters before the slots: the map logits' offset
@@ -541,11 +540,10 @@ class FactoredFieldFunction(_Base):
 
 def factored_to_casadi(map_model, pair_model, layout: FactoredLayout, name: str = "factored_field"):
     """The factored field function of a map field (3 inputs) and a pair field (7 inputs, its sizes
-    treated as constants) for ``layout``: a :class:`FactoredFieldFunction` (a ``casadi.Function``),
-    pinned for the life of the process. A snapshot of both models' weights (later training does not
-    change it). ``pair_model`` may be None when ``layout.n_slots == 0``."""
+    treated as constants) for ``layout``: a :class:`FactoredFieldFunction` (a ``casadi.Function``;
+    keep it while functions built from it are used, see ``field.export``). A snapshot of both
+    models' weights (later training does not change it). ``pair_model`` may be None when
+    ``layout.n_slots == 0``."""
     map_ff = freeze(map_model)
     pair_ff = freeze(pair_model, None, 3) if layout.n_slots else None
-    fun = FactoredFieldFunction(name, FactoredEvaluator(map_ff, pair_ff, layout))
-    _pin(fun)
-    return fun
+    return FactoredFieldFunction(name, FactoredEvaluator(map_ff, pair_ff, layout))

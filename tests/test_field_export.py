@@ -121,12 +121,39 @@ def test_fast_form_solves_like_plain_in_ipopt_and_survives_gc():
     p_ref = _pose_matrix(20, seed=3)
     solutions = {}
     for form in ("plain", "fast"):
-        solver = _small_nlp(field.to_casadi(model, 20, form), p_ref)
-        gc.collect()  # the NLP must not depend on the Python caller holding the export
+        # the solver owns the export it was built from (CasADi holds only raw pointers to callbacks)
+        solver = field.keep_alive(_small_nlp(fun := field.to_casadi(model, 20, form), p_ref), fun)
+        del fun
+        gc.collect()
         res = solver(x0=ca.vec(ca.DM(p_ref)))
         assert solver.stats()["success"], form
         solutions[form] = np.asarray(res["x"]).ravel()
     np.testing.assert_allclose(solutions["fast"], solutions["plain"], atol=1e-7)
+
+
+@pytest.mark.parametrize("chunk", [None, 8])
+def test_an_export_is_collected_with_its_last_owner(chunk):
+    import weakref
+
+    from formulations.ipopt import IpoptConfig, solve
+    from formulations.nlp import NlpConfig, build_nlp, n_field_points
+    from formulations.problem import Problem, Weights
+
+    problem = Problem(start=(1.0, 1.0, 0.0), goal=(9.0, 1.5, 0.0), desired_speed=5.0, max_curvature=0.5,
+                      bounds=(0.0, 0.0, 10.0, 10.0), n_poses=8)
+    k = n_field_points(problem, NlpConfig())
+    fun = field.to_casadi(_model("softplus"), k, "fast", chunk=chunk)
+    gone = weakref.ref(fun._field_chunks[0] if chunk and k > chunk else fun)
+    nlp = build_nlp(problem, Weights(), fun, NlpConfig())
+    del fun
+    gc.collect()
+    x = np.linspace(1.0, 9.0, 8)
+    start = np.column_stack([x, np.linspace(1.0, 1.5, 8), np.zeros(8), (x - 1.0) / 4.0])
+    assert solve(nlp, nlp.pack(start), IpoptConfig(max_iter=30)).iterations > 0  # the NLP owns it
+    assert gone() is not None
+    del nlp
+    gc.collect()
+    assert gone() is None  # no process-lifetime pin: nothing leaks per plan
 
 
 def test_export_is_a_snapshot():
