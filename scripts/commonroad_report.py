@@ -45,11 +45,13 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
+from compare.options import typed_options  # noqa: E402
 from dnfomp_nlp.commonroad import OBSTACLE_END, load_commonroad_with_info  # noqa: E402
 from dnfomp_nlp.commonroad.checker import PARTS, check_solution  # noqa: E402
 from dnfomp_nlp.commonroad.solution import ks_states, peer_states, states_centres, write_solution  # noqa: E402
+from dnfomp_nlp.config import resolves  # noqa: E402
 from dnfomp_nlp.geometry import check_trajectory, rectangle_corners  # noqa: E402
-from dnfomp_nlp.planning import plan  # noqa: E402
+from dnfomp_nlp.planning import make_config, plan  # noqa: E402
 from dnfomp_nlp.registry import METHODS  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -119,11 +121,12 @@ def export(result, scenario, info) -> tuple[object, object, str]:
     return states, centres, "ks fit"
 
 
-def run_one(row: dict, path: Path, scenario, info, method: str, seed: int, out: Path) -> dict:
+def run_one(row: dict, path: Path, scenario, info, method: str, seed: int, out: Path,
+            options: dict | None = None) -> dict:
     """Fill ``row`` (a ``_blank`` row) step by step, so that a step that raises leaves the earlier
     ones; returns what the figure needs (exported centres, verdict)."""
     t0 = time.perf_counter()
-    result = plan(scenario, method=method, seed=seed)
+    result = plan(scenario, method=method, seed=seed, **(options or {}))
     one_off = float(result.timings.get("map_field_one_off", 0.0))
     row.update(
         # the first plan on a map trains its map field once (then cached): reported apart
@@ -178,8 +181,10 @@ def _journal(out: Path, row: dict) -> None:
         fh.write(json.dumps(row, default=str) + "\n")
 
 
-def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_type: int):
-    """Rows (and figure data) of every method and seed on one scenario file."""
+def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_type: int,
+             options: dict | None = None):
+    """Rows (and figure data) of every method and seed on one scenario file; options: per method
+    its settings (dotted config paths, typed)."""
     try:
         scenario, info = load_commonroad_with_info(path, obstacle_end=obstacle_end, vehicle_type=vehicle_type)
     except Exception as err:  # noqa: BLE001  (a scenario we cannot read is a row, not a stop)
@@ -199,7 +204,7 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
         for seed in seeds:
             row = _blank(path, method, seed) | {"scenario": info["scenario_id"]}
             try:
-                data = run_one(row, path, scenario, info, method, seed, out)
+                data = run_one(row, path, scenario, info, method, seed, out, (options or {}).get(method))
                 if seed == seeds[0]:
                     shown[method] = data
             except Exception as err:  # noqa: BLE001
@@ -405,6 +410,8 @@ def main(argv=None) -> int:
     ap.add_argument("--obstacle-end", choices=OBSTACLE_END, default="vanish")
     ap.add_argument("--vehicle-type", type=int, default=2, choices=(1, 2, 3))
     ap.add_argument("--out", type=Path, default=REPO / "results" / "commonroad")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="PATH=VALUE",
+                    help="a setting for every method whose config has it, e.g. --set field_model=scenario")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     register_peers()
@@ -412,6 +419,18 @@ def main(argv=None) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         ap.error(f"unknown or not installed methods {unknown}; registered: {sorted(METHODS)}")
+    bad = [item for item in args.settings if "=" not in item]
+    if bad:
+        ap.error(f"--set takes PATH=VALUE, got {bad}")
+    texts = dict(item.split("=", 1) for item in args.settings)
+    unused = [k for k in texts if not any(resolves(make_config(m), k) for m in methods)]
+    if unused:
+        ap.error(f"--set {unused}: no setting of that name in the configs of {methods}")
+    try:  # typed by each method's config tree: a bad setting fails here, before any run
+        options = {m: typed_options(m, {k: v for k, v in texts.items() if resolves(make_config(m), k)},
+                                    make_config) for m in methods}
+    except (ValueError, TypeError) as err:
+        ap.error(str(err))
     files = args.scenarios or sorted(SHARED.glob("*.xml"))
     if not files:
         ap.error(f"no CommonRoad files (looked in {SHARED})")
@@ -421,7 +440,7 @@ def main(argv=None) -> int:
     rows, panels = [], []
     for path in files:
         mine, scenario, info, shown = run_file(
-            Path(path), methods, args.seeds, args.out, args.obstacle_end, args.vehicle_type
+            Path(path), methods, args.seeds, args.out, args.obstacle_end, args.vehicle_type, options
         )
         rows += mine
         panels.append((Path(path).name, scenario, info, shown, mine))
@@ -435,7 +454,7 @@ def main(argv=None) -> int:
     text = (
         f"## CommonRoad scenarios ({len(files)} files, methods {', '.join(methods)}, seeds "
         f"{' '.join(map(str, args.seeds))}, vehicle type {args.vehicle_type}, "
-        f"obstacle_end {args.obstacle_end})"
+        f"obstacle_end {args.obstacle_end}{', settings ' + ' '.join(args.settings) if args.settings else ''})"
         f"\n\n{totals(rows)}\n\n{markdown_table(summary_rows(rows))}\n\nfigure: {fig}\n"
     )
     (args.out / "commonroad_summary.md").write_text(text)
