@@ -70,9 +70,16 @@ class FactoredConfig:
     slower per IPOPT iteration).
     softplus_beta: beta of the collision penalty ``softplus_beta(F)`` with these fields (None: the
     method's ``weights.softplus_beta``, 10, which the per-plan field uses). Both fields' logits are
-    about -sd / 0.25 m, so beta 1 spreads the penalty over about 0.25 m of clearance, where beta 10
+    about -sd / 0.25 m, so beta b spreads the penalty over about 0.25 / b m of clearance. Beta 10
     (a 2.5 cm boundary layer) took more iterations: crossing 69 in 3 rounds against 31 in one
-    (scripts/bench_factored.py).
+    (scripts/bench_factored.py). Beta 1 leaves a far-field penalty of softplus_1(-8) ~ 3e-4 per
+    point whose ripples (the networks are only nearly flat beyond 2 m) made IPOPT zigzag on the
+    CommonRoad highways with 12 and 22 cars (US101-3, -4: 200 iterations, no convergence, in every
+    round); beta 2 converged on US101-3 only, 3 and 5 on both, and beta 3, the widest of those
+    (8 cm), kept random_city 0-49 and the traffic cases at 57/57 solved and bench_factored at 10/10
+    cold, 20/20 replans, as beta 1 did (scripts/commonroad_report.py --set
+    factored.softplus_beta=..., scripts/bench_robustness.py --set ..., scripts/bench_factored.py
+    --factored ...).
     """
 
     max_obstacles: int = 8
@@ -84,7 +91,7 @@ class FactoredConfig:
     use_cache: bool = True
     map: Any = field(default_factory=_map_train_config)
     pair_path: str | None = None
-    softplus_beta: float | None = 1.0
+    softplus_beta: float | None = 3.0
     field_form: str = "callback"
 
     def __post_init__(self) -> None:
