@@ -106,7 +106,10 @@ class ScenarioField(CollisionModel):
     def _export(self, k: int):
         from field.export import to_casadi
 
-        return to_casadi(self.trainer.model, k, form=self.config.loop.field_form) if k else None
+        loop = self.config.loop
+        if not k:
+            return None
+        return to_casadi(self.trainer.model, k, form=loop.field_form, smooth_relu=loop.smooth_relu)
 
     def build(self, problem, config) -> Nlp:
         return build_nlp(

@@ -68,6 +68,10 @@ class LoopConfig:
     trained region and diverged on the crossing scenario). warm_resolve: re-solve a round from the
     previous round's primal and multipliers with the solver's warm-start options, else from its
     primal only. replan_refine_steps: field refinement steps of a warm re-solve after the world changed.
+    smooth_relu: for a ReLU per-scenario field (``field.activation="relu"``, the paper's), the export
+    evaluates softplus of this beta (1 / logit units) in place of each ReLU, so that IPOPT sees a
+    twice-differentiable function (the torch model and its training keep the ReLU); None: the trained
+    activation as it is (issue 14, item 4; ``scripts/bench_nlp.py`` variant ``ipopt_relu_smooth``).
     """
 
     n_rounds: int = 8
@@ -83,6 +87,7 @@ class LoopConfig:
     trust_t: float = 3.0
     warm_resolve: bool = True
     replan_refine_steps: int = 20
+    smooth_relu: float | None = None
 
     def __post_init__(self) -> None:
         if self.n_rounds < 1:
@@ -91,6 +96,8 @@ class LoopConfig:
             raise ValueError(f"target_accuracy is a fraction in (0.5, 1], got {self.target_accuracy}")
         if self.field_form not in FIELD_FORMS:
             raise ValueError(f"field_form must be one of {FIELD_FORMS}, got {self.field_form!r}")
+        if self.smooth_relu is not None and not (0.0 < self.smooth_relu < float("inf")):
+            raise ValueError(f"smooth_relu must be a positive beta or None, got {self.smooth_relu}")
         for name in ("train_max_steps", "refine_steps", "replan_refine_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -121,8 +128,8 @@ class NlpPlanConfig:
     once a map's field exists; or "scenario", the paper's per-plan field F(x, y, theta, t) trained on
     this scenario (``field``, ``train``), the faithful mode. Measured (scripts/bench_robustness.py,
     random_city seeds 0-9 and the 7 traffic cases, ipopt): factored 10/10 and 5/7 solved, scenario
-    4/10 and 5/7 (its per-plan field errs by decimetres at street corners). nlp: how the problem is posed; loop: the rounds; weights: the loss weights (Table I; the
-    sensitivity study varies them).
+    4/10 and 5/7 (its per-plan field errs by decimetres at street corners). nlp: how the problem is
+    posed; loop: the rounds; weights: the loss weights (Table I; the sensitivity study varies them).
     """
 
     field_model: str = "factored"

@@ -7,6 +7,8 @@
 Variants: ``ipopt`` (the default NLP: the factored field, a map field trained once per map and cached
 plus the shipped pair field, nothing trained per plan), ``ipopt_scenario`` (the per-scenario field the
 paper trains, tanh, retrained every plan), ``ipopt_relu`` (the paper's ReLU field in the same NLP),
+``ipopt_relu_smooth`` (that ReLU field exported with softplus of beta 5 in place of each ReLU,
+``loop.smooth_relu``),
 ``sqp_osqp`` (Gauss-Newton SQP with OSQP, default field), ``adam`` (the paper's optimiser, 700
 iterations as the paper) and ``nfomp`` (static baseline). Every run starts from the same default
 initial path (``planning.initial_path``: heading-aware Hybrid A*, timed around the moving cars),
@@ -42,6 +44,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "ipopt": ("ipopt", {}),
     "ipopt_scenario": ("ipopt", {"field_model": "scenario"}),
     "ipopt_relu": ("ipopt", {"field_model": "scenario", "field.activation": "relu"}),
+    "ipopt_relu_smooth": (
+        "ipopt", {"field_model": "scenario", "field.activation": "relu", "loop.smooth_relu": 5.0}
+    ),
     "sqp_osqp": ("sqp_osqp", {}),
     "adam": ("adam", {}),
     "nfomp": ("nfomp", {}),

@@ -126,3 +126,15 @@ def test_the_factored_field_plans_without_training_per_plan(scenario):
     late = [MovingObstacle(car.length, car.width, car.t + 0.5, car.x, car.y, car.theta)]
     moved = planner.replan(moving_obstacles=late)
     assert moved.status == "solved" and moved.timings["field_training"] < 0.1
+
+
+@pytest.mark.slow
+def test_the_papers_relu_field_exported_with_softplus_plans(scenario):
+    # the paper's ReLU per-scenario field, evaluated in the NLP with softplus(beta 5) in place of ReLU
+    r = plan(scenario, "ipopt", seed=0, n_poses=30, field_model="scenario",
+             **{"field.activation": "relu", "loop.smooth_relu": 5.0})
+    fn = r.extra["warm_state"].nlp.field_fn
+    assert fn.smooth_relu == 5.0 and fn.ev.ff.act.name == "relu~softplus(beta=5)"
+    assert r.status == "solved", r.message
+    with pytest.raises(ValueError, match="smooth_relu"):
+        plan(scenario, "ipopt", seed=0, n_poses=30, **{"loop.smooth_relu": -1.0})
