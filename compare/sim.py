@@ -362,7 +362,7 @@ def simulate(
         s_see = max(float(np.interp(t + follower.horizon, plan.t, s_plan)), s_c + v * follower.horizon)
         # the speed loop lags by about 1/k_v + tau: brake for what lies ahead that much earlier
         react = v * (1.0 / follower.speed_gain + tau)
-        v_here, v_ahead = _speeds_by_place(s_c, s_see, s_mid, v_by_place, float(s_plan[-1]),
+        v_here, v_ahead = speeds_by_place(s_c, s_see, s_mid, v_by_place, float(s_plan[-1]),
                                            follower.anticipation_decel, react)
         v_cap = min(follower.speed_ratio * v_here, v_ahead) + follower.creep_speed
         v_cmd = min(max(v_ref + follower.position_gain * (s_ref - s_c), 0.0), v_cap)
@@ -411,7 +411,7 @@ def simulate(
     return _assemble(plan, t_arr, out, row, vehicle, follower)
 
 
-def _speeds_by_place(s: float, s_see: float, s_mid: np.ndarray, v_mid: np.ndarray, s_end: float,
+def speeds_by_place(s: float, s_see: float, s_mid: np.ndarray, v_mid: np.ndarray, s_end: float,
                      decel: float, react: float = 0.0) -> tuple[float, float]:
     """(plan speed at place s, fastest speed at s from which every planned speed in (s, s_see] is
     reachable braking at ``decel`` after ``react`` m of reaction, or at the plan's own harder

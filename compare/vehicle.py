@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from compare.sim import FollowerConfig, VehicleParams
+from compare.sim import FollowerConfig, VehicleParams, speeds_by_place
 from dnfomp_nlp.trajectory import Trajectory
 from formulations.se2 import wrap_angle
 
@@ -323,7 +323,7 @@ class PlanFollower:
             s_ref, v_ref, a_ref = float(self.s_plan[-1]), 0.0, 0.0
         s_see = max(float(np.interp(t + cfg.horizon, self.plan.t, self.s_plan)), self.s_c + v * cfg.horizon)
         react = v * (1.0 / cfg.speed_gain + tau)
-        v_here, v_ahead = _speeds_by_place(self.s_c, s_see, self.s_mid, self.v_by_place,
+        v_here, v_ahead = speeds_by_place(self.s_c, s_see, self.s_mid, self.v_by_place,
                                            float(self.s_plan[-1]), cfg.anticipation_decel, react)
         v_cap = min(cfg.speed_ratio * v_here, v_ahead) + cfg.creep_speed
         v_cmd = min(max(v_ref + cfg.position_gain * (s_ref - self.s_c), 0.0), v_cap)
@@ -349,21 +349,6 @@ class PlanFollower:
         limit = min(veh.max_steer, grip)
         return min(max(delta_cmd, -limit), limit), force
 
-
-def _speeds_by_place(s: float, s_see: float, s_mid: np.ndarray, v_mid: np.ndarray, s_end: float,
-                     decel: float, react: float) -> tuple[float, float]:
-    """(planned speed at place s, fastest speed at s from which every planned speed up to s_see is
-    reachable braking at ``decel`` after ``react`` m), m/s; never below the first; 0 past the end."""
-    if s >= s_end:
-        return 0.0, 0.0
-    i0 = int(np.searchsorted(s_mid, s))
-    i1 = int(np.searchsorted(s_mid, min(s_see, s_end), side="right"))
-    here = float(np.interp(s, s_mid, v_mid))
-    ahead = v_mid[i0:i1]
-    if ahead.size == 0:
-        return here, here
-    reach = np.sqrt(ahead * ahead + 2.0 * decel * np.maximum(s_mid[i0:i1] - s - react, 0.0))
-    return here, max(here, float(reach.min()))
 
 
 def rear_offset(car) -> float:

@@ -130,14 +130,13 @@ def _write(buf, values: np.ndarray) -> None:
         np.frombuffer(buf, dtype=np.float64)[:] = values.reshape(-1)
 
 
-class _Base(ca.Callback):
-    """Common plumbing: fixed k, inputs are the pose matrix then nominal outputs of the parent."""
+class BufferCallback(ca.Callback):
+    """A ``casadi.Callback`` of fixed input and output sparsities evaluated on raw buffers (the
+    plumbing the field exports share); subclasses set their state, then call ``_setup``."""
 
-    def __init__(self, name: str, ev: CachedEvaluator, k: int, in_sp, out_sp, opts: dict | None = None):
-        ca.Callback.__init__(self)
-        self.ev, self.k, self.d, self.m = ev, k, ev.ff.n_in, ev.ff.n_var
-        self._in_sp, self._out_sp = in_sp, out_sp
-        self._children = []  # derivative callbacks must outlive this one
+    def _setup(self, name: str, in_sp, out_sp, opts: dict | None = None) -> None:
+        self._in_sp, self._out_sp = list(in_sp), list(out_sp)
+        self._children: list = []  # derivative callbacks must outlive this one
         self.construct(name, dict(opts or {}))
 
     def get_n_in(self):
@@ -156,6 +155,15 @@ class _Base(ca.Callback):
     # 0.8 ms per Hessian of 100 poses, as much as the numerics
     def has_eval_buffer(self):
         return True
+
+
+class _Base(BufferCallback):
+    """Fixed k; inputs are the pose matrix then nominal outputs of the parent."""
+
+    def __init__(self, name: str, ev: CachedEvaluator, k: int, in_sp, out_sp, opts: dict | None = None):
+        ca.Callback.__init__(self)
+        self.ev, self.k, self.d, self.m = ev, k, ev.ff.n_in, ev.ff.n_var
+        self._setup(name, in_sp, out_sp, opts)
 
 
 class _FieldHess(_Base):

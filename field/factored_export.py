@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from field.export import BufferCallback, _write
 from field.kernels import FrozenNetwork, first_order, forward, freeze, second_order
 
 #: parameters before the slots: the map logits' offset
@@ -382,36 +383,14 @@ def _array(buf, shape) -> np.ndarray:
     return np.frombuffer(buf, dtype=np.float64).reshape(shape)
 
 
-def _write(buf, values: np.ndarray) -> None:
-    if buf is not None:  # CasADi passes None for an output nobody asked for
-        np.frombuffer(buf, dtype=np.float64)[:] = values.reshape(-1)
-
-
-class _Base(ca.Callback):
+class _Base(BufferCallback):
     """Fixed shapes; the first two inputs are P (4 x k) and q; outputs given by their sparsities."""
 
     def __init__(self, name: str, ev: FactoredEvaluator, pat: _Patterns, in_sp, out_sp, opts=None):
         ca.Callback.__init__(self)
         self.ev, self.pat = ev, pat
         self.k, self.nq = ev.layout.k, ev.layout.n_params
-        self._in_sp, self._out_sp = list(in_sp), list(out_sp)
-        self._children: list = []  # derivative callbacks must outlive this one
-        self.construct(name, dict(opts or {}))
-
-    def get_n_in(self):
-        return len(self._in_sp)
-
-    def get_n_out(self):
-        return len(self._out_sp)
-
-    def get_sparsity_in(self, i):
-        return self._in_sp[i]
-
-    def get_sparsity_out(self, i):
-        return self._out_sp[i]
-
-    def has_eval_buffer(self):
-        return True
+        self._setup(name, in_sp, out_sp, opts)
 
     def _pq(self, arg) -> tuple[np.ndarray, np.ndarray]:
         # P's column-major buffer is the (k, 4) array of poses; q a vector
