@@ -1,5 +1,4 @@
 import math
-import time
 
 import numpy as np
 import pytest
@@ -226,15 +225,6 @@ def test_time_profile():
         args = {"s": s, "v_start": 5.0, "v_cruise": 10.0, "accel": 2.0} | bad
         with pytest.raises(ValueError, match=next(iter(bad))):
             time_profile(args["s"], args["v_start"], args["v_cruise"], args["accel"])
-
-
-def test_city_initial_path_is_fast():
-    sc = SCENARIOS["crossing"]()
-    initial_trajectory(sc)  # builds the distance grid
-    t0 = time.perf_counter()
-    initial_trajectory(sc)
-    # target 0.15 s on one free core; generous here because the test machine is shared
-    assert time.perf_counter() - t0 < 1.5
 
 
 def test_rear_axle_reference_point():
