@@ -194,6 +194,9 @@ class FactoredField(CollisionModel):
         self.grid = factored.obstacle_grid(scenario, self.fc)
         self._set_world(scenario, initial)
         self.n_slots = max(1, len(self.slots)) if scenario.moving_obstacles else 0
+        self.escaping = False  # a round collided: the rounds after it use fc.escape_softplus_beta
+        self._rebuild = False
+        self._config = config
 
     def _set_world(self, scenario, route: np.ndarray) -> None:
         self.scenario = scenario
@@ -216,12 +219,19 @@ class FactoredField(CollisionModel):
     def field(self):
         return self.map_field
 
+    def _beta(self) -> float | None:
+        """The collision penalty's softplus beta now (None: the method's weights.softplus_beta)."""
+        if self.escaping and self.fc.escape_softplus_beta is not None:
+            return self.fc.escape_softplus_beta
+        return self.fc.softplus_beta
+
     def build(self, problem, config) -> Nlp:
         """The NLP for ``problem``: from the process's cache of built factored NLPs when one with the
         same map field file, pair field, structure, slots, obstacle grid and configuration exists (a new
         problem and obstacle trajectories are parameters and bounds), else built and cached."""
         if config.nlp.collision != "penalty":
             raise ValueError("the factored collision model supports nlp.collision='penalty' only")
+        self._config = config
         key = None
         if self.map_path is not None:  # a field that is not in the file cache has no stable identity
             key = (
@@ -233,6 +243,7 @@ class FactoredField(CollisionModel):
                 self.n_slots,
                 tuple(self.grid.tolist()),
                 self.ego_size,
+                self._beta(),
             )
             nlp = factored.cached_nlp(key)
             if nlp is not None:
@@ -257,11 +268,14 @@ class FactoredField(CollisionModel):
             )  # sizes: parameters
             fn = factored.field_function(map_fn, pair_fn, k, self.n_slots, self.grid, self.ego_size, self.fc)
         weights = config.weights
-        if self.fc.softplus_beta is not None:
-            weights = dataclasses.replace(weights, softplus_beta=self.fc.softplus_beta)
+        if self._beta() is not None:
+            weights = dataclasses.replace(weights, softplus_beta=self._beta())
         return build_nlp(problem, weights, fn, config.nlp, field_params=self.params())
 
     def before_round(self, nlp: Nlp, first: bool) -> Nlp:
+        if self._rebuild:  # the first round after a collision: the same NLP with the wider penalty
+            self._rebuild = False
+            return self.build(nlp.problem, self._config)
         return nlp.with_field_params(self.params())
 
     def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
@@ -269,9 +283,17 @@ class FactoredField(CollisionModel):
 
         A plan that hit the static map: with a distance-like map field (logit about -sd / tau), raise
         its logits by 0.25 m / tau (at most 1 m), a margin of about 0.25 m more; a classifier map field
-        has no such knob (False: the collision is reported as it is).
+        has no such knob (False: the collision is reported as it is). The first collision also switches
+        the penalty to ``escape_softplus_beta`` for the rounds that follow (``FactoredConfig``).
         """
         what = (report.first_collision or {}).get("what", "")
+        switched = not self.escaping and self.fc.escape_softplus_beta not in (None, self.fc.softplus_beta)
+        if switched:  # the rounds from now on use the wider penalty (and the growth below)
+            self.escaping = self._rebuild = True
+        return self._grow(what) or switched
+
+    def _grow(self, what: str) -> bool:
+        """Grow what was hit (see ``adapt``); False when it is at its limit or cannot grow."""
         if not what.startswith("moving:"):
             if not self.map_tau or self.map_growth >= 1.0:
                 return False
@@ -286,6 +308,7 @@ class FactoredField(CollisionModel):
     def fork(self) -> CollisionModel:
         twin = super().fork()
         twin.growth = dict(self.growth)
+        twin._rebuild = False
         return twin
 
     def retarget(self, scenario, guarded, route: np.ndarray) -> bool:

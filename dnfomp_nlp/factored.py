@@ -80,6 +80,12 @@ class FactoredConfig:
     cold, 20/20 replans, as beta 1 did (scripts/commonroad_report.py --set
     factored.softplus_beta=..., scripts/bench_robustness.py --set ..., scripts/bench_factored.py
     --factored ...).
+    escape_softplus_beta: the beta of the rounds after one whose plan collided (None: keep
+    softplus_beta). A narrow penalty converges well in dense traffic but gives a plan that overlaps
+    a car little reason to leave it; beta 1 spreads the penalty over 0.25 m. Measured: the CommonRoad
+    end-to-end test road (ego at 20 m/s 20 m behind a car at 10 m/s) collided in all 5 rounds with
+    beta 2, 3 or 5 throughout and was solved in round 3 with beta 1; with this switch, US101-3/-4
+    still converge at beta 3 in their first round.
     """
 
     max_obstacles: int = 8
@@ -92,6 +98,7 @@ class FactoredConfig:
     map: Any = field(default_factory=_map_train_config)
     pair_path: str | None = None
     softplus_beta: float | None = 3.0
+    escape_softplus_beta: float | None = 1.0
     field_form: str = "callback"
 
     def __post_init__(self) -> None:
@@ -102,6 +109,10 @@ class FactoredConfig:
         for name in ("obstacle_radius", "obstacle_dt", "gate_sharpness", "gate_depth"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.escape_softplus_beta is not None and not self.escape_softplus_beta > 0:
+            raise ValueError(
+                f"escape_softplus_beta must be positive or None, got {self.escape_softplus_beta}"
+            )
         if self.softplus_beta is not None and not self.softplus_beta > 0:
             raise ValueError(f"softplus_beta must be positive or None, got {self.softplus_beta}")
         if not self.horizon_pad >= 0:

@@ -138,3 +138,12 @@ def test_the_papers_relu_field_exported_with_softplus_plans(scenario):
     assert r.status == "solved", r.message
     with pytest.raises(ValueError, match="smooth_relu"):
         plan(scenario, "ipopt", seed=0, n_poses=30, **{"loop.smooth_relu": -1.0})
+
+
+def test_the_factored_penalty_settings_are_checked():
+    from dnfomp_nlp.planning import make_config
+
+    assert make_config("ipopt").factored.escape_softplus_beta == 1.0
+    for bad in (-1.0, 0.0):
+        with pytest.raises(ValueError, match="escape_softplus_beta"):
+            make_config("ipopt", {"factored.escape_softplus_beta": bad})
