@@ -11,9 +11,7 @@ pytest.importorskip("commonroad")
 torch.set_num_threads(1)
 
 from commonroad.scenario.state import CustomState  # noqa: E402
-from shapely.geometry import Point, Polygon, box  # noqa: E402
-from shapely.ops import unary_union  # noqa: E402
-from test_commonroad_builder import (  # noqa: E402
+from commonroad_files import (  # noqa: E402
     DT,
     LANE,
     OBS_LENGTH,
@@ -25,6 +23,8 @@ from test_commonroad_builder import (  # noqa: E402
     goal_state,
     write_road,
 )
+from shapely.geometry import Point, Polygon, box  # noqa: E402
+from shapely.ops import unary_union  # noqa: E402
 
 from dnfomp_nlp.astar import astar_trajectory  # noqa: E402
 from dnfomp_nlp.commonroad import (  # noqa: E402

@@ -26,7 +26,7 @@ from commonroad.common.solution import (  # noqa: E402
 )
 from commonroad.scenario.state import KSState  # noqa: E402
 from commonroad.scenario.trajectory import Trajectory as CrTrajectory  # noqa: E402
-from test_commonroad_builder import LANE, goal_state, rect, write_road  # noqa: E402
+from commonroad_files import LANE, goal_state, rect, write_road  # noqa: E402
 
 from dnfomp_nlp.commonroad import checker, load_commonroad, load_commonroad_with_info, vehicle_parameters  # noqa: E402
 from dnfomp_nlp.commonroad.loader import read_commonroad  # noqa: E402

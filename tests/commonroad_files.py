@@ -1,4 +1,4 @@
-"""Small CommonRoad files written with commonroad-io itself, for the CommonRoad tests (no tests here).
+"""Small CommonRoad files written with commonroad-io itself, for the CommonRoad tests (helpers, no tests).
 
 The same code writes them under commonroad-io 2024.3 (``commonroad.geometry.shape``) and 2026.1
 (``commonroad.geometry.occupancy`` / ``obstacle_shapes``): the few shape constructors that differ
