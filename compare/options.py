@@ -9,8 +9,17 @@ the config tree it returns, so that ``plan(**options)`` in a worker gets exactly
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, NoReturn
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a usage error on one stderr line (exit status 2) instead of usage + error:
+    the command-line tools' shared convention for bad input."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def split_settings(items: Sequence[str], methods: Sequence[str]) -> dict[str, dict[str, str]]:

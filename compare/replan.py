@@ -53,11 +53,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
 from compare import records
+from compare.options import OneLineParser
 from compare.sim import FollowerConfig, VehicleParams
 from compare.vehicle import (
     DEFAULT_FOLLOWER,
@@ -1082,19 +1083,12 @@ def _deviation_text(dev: dict[str, Any]) -> str:
 
 
 # ============================================================================ CLI
-class _Parser(argparse.ArgumentParser):
-    """argparse reporting a usage error on one stderr line (exit status 2)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     from dnfomp_nlp.planners_nlp import FIELD_MODELS, NLP_SOLVERS
     from dnfomp_nlp.planning import make_config
     from dnfomp_nlp.scenarios import SCENARIOS
 
-    p = _Parser(prog=PROG, description="Closed-loop replanning while the moving car deviates from its "
+    p = OneLineParser(prog=PROG, description="Closed-loop replanning while the moving car deviates from its "
                                        "announced schedule; records, a table and a figure.")
     p.add_argument("--scenario", default=None,
                    help=f"{', '.join(SCENARIOS)}, 'all' (every built-in), or a scenario .json / CommonRoad "

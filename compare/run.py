@@ -41,10 +41,10 @@ import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 from compare import records, sweep, tables
-from compare.options import find_paths, split_settings, typed_options
+from compare.options import OneLineParser, find_paths, split_settings, typed_options
 from compare.peers import OPTIONAL_METHODS, register_peers
 from dnfomp_nlp.registry import METHODS
 
@@ -73,13 +73,6 @@ UNLIMITED_S = 1e6
 #: the files an earlier run left in a folder (removed when a new run starts there)
 OUTPUT_FILES = ("results.json", "runs.csv", "trace.csv", "experiment.json", "table.txt", "paths.png",
                 "speeds.png", "convergence.png", "field_slice.png", "animation.gif", "acceleration.png")
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a usage error on one stderr line (exit status 2) instead of usage + error."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -120,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     scenario_names = [*builtin_scenarios(), *SPECIAL_SCENARIOS]
     available = [m for m in DEFAULT_METHODS if m in METHODS]
-    p = _Parser(
+    p = OneLineParser(
         prog=PROG,
         description="Run planning methods side by side on scenarios and seeds; write records, "
                     "a Table III-like summary and figures.",

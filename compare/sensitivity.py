@@ -26,7 +26,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import matplotlib
 
@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from compare import figures, records, tables  # noqa: E402
+from compare.options import OneLineParser  # noqa: E402
 from compare.peers import register_peers  # noqa: E402
 from compare.run import parse_methods, parse_seeds  # noqa: E402
 from dnfomp_nlp.astar import astar_trajectory  # noqa: E402
@@ -62,16 +63,9 @@ LEADING = ("scenario", "method", "ratio", "seed", "w_time", "w_vel", "status", "
            "collision_free", "dt_cv", "ds_cv", "wall_s")
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse reporting a usage error on one stderr line (exit status 2)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Trajectory quality against the ratio w_time / w_vel (paper Fig. 5), "
-                                       "w_vel fixed at Table I's value.")
+    p = OneLineParser(prog=PROG, description="Trajectory quality against the ratio w_time / w_vel "
+                                             "(paper Fig. 5), w_vel fixed at Table I's value.")
     p.add_argument("--scenario", default="crossing",
                    help=f"a built-in name ({', '.join(SCENARIOS)}) or a scenario .json / CommonRoad .xml "
                         "path (default crossing)")

@@ -249,7 +249,7 @@ class DriveResult:
 
 # ---------------------------------------------------------------------------------------- the plan
 @dataclass(frozen=True, eq=False)
-class _Path:
+class PolylinePath:
     """A polyline with cumulative arc length, extended straight past its end by ``extension`` m."""
 
     x: np.ndarray
@@ -257,7 +257,7 @@ class _Path:
     s: np.ndarray
 
     @classmethod
-    def build(cls, x: np.ndarray, y: np.ndarray, end_heading: float, extension: float) -> _Path:
+    def build(cls, x: np.ndarray, y: np.ndarray, end_heading: float, extension: float) -> PolylinePath:
         xe = np.append(x, x[-1] + extension * math.cos(end_heading))
         ye = np.append(y, y[-1] + extension * math.sin(end_heading))
         s = cumulative_arclength(xe, ye)
@@ -327,9 +327,9 @@ def simulate(
 
     ext = follower.lookahead_max + 5.0
     s_plan = plan.arclength
-    centre_path = _Path.build(plan.x, plan.y, float(plan.theta[-1]), ext)
+    centre_path = PolylinePath.build(plan.x, plan.y, float(plan.theta[-1]), ext)
     rx, ry, _ = centre_to_rear(plan.x, plan.y, plan.theta, vehicle)
-    rear_path = _Path.build(rx, ry, float(plan.theta[-1]), ext)
+    rear_path = PolylinePath.build(rx, ry, float(plan.theta[-1]), ext)
     # plan time -> rear-axle arc length, to know how far the follower sees
     s_rear_plan = rear_path.s[: plan.n]
     t_knots, v_knots, a_knots = _speed_profile(plan)

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from compare.drive import json_safe, plot_stiffness, stiffness_sweep
+from compare.options import OneLineParser
 from compare.records import check_writable, write_text
 
 _COLUMNS = (
@@ -39,13 +40,8 @@ class UsageError(Exception):
     """Bad command-line input: reported as one line, exit code 2."""
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m compare.stiffness", description=__doc__.split("\n")[0])
+    p = OneLineParser(prog="python -m compare.stiffness", description=__doc__.split("\n")[0])
     p.add_argument("--scenario", default=None,
                    help="scenario name or JSON path (default: the one in --plan, else crossing)")
     p.add_argument("--plan", type=Path, default=None, help="results.json from compare.run")

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from compare.sim import FollowerConfig, VehicleParams, speeds_by_place
+from compare.sim import FollowerConfig, PolylinePath, VehicleParams, speeds_by_place
 from dnfomp_nlp.trajectory import Trajectory
 from formulations.se2 import wrap_angle
 
@@ -244,30 +244,6 @@ def make_car(model: str, vehicle: VehicleParams = DEFAULT_VEHICLE, vehicle_type:
 
 
 # ---------------------------------------------------------------------------------------- driver
-class _Path:
-    """A polyline with cumulative arc length, extended straight past its end."""
-
-    def __init__(self, x: np.ndarray, y: np.ndarray, end_heading: float, extension: float) -> None:
-        self.x = np.append(x, x[-1] + extension * math.cos(end_heading))
-        self.y = np.append(y, y[-1] + extension * math.sin(end_heading))
-        self.s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(self.x), np.diff(self.y)))])
-
-    def project(self, px: float, py: float, s_hint: float, back: float, ahead: float) -> float:
-        """Arc length of the point closest to (px, py) among the segments near ``s_hint``."""
-        i0 = max(int(np.searchsorted(self.s, s_hint - back)) - 1, 0)
-        i1 = min(int(np.searchsorted(self.s, s_hint + ahead)) + 1, self.s.size - 1)
-        if i1 <= i0:
-            i1 = min(i0 + 1, self.s.size - 1)
-        ax, ay = self.x[i0:i1], self.y[i0:i1]
-        dx, dy = self.x[i0 + 1:i1 + 1] - ax, self.y[i0 + 1:i1 + 1] - ay
-        u = np.clip(((px - ax) * dx + (py - ay) * dy) / np.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
-        k = int(np.argmin((ax + u * dx - px) ** 2 + (ay + u * dy - py) ** 2))
-        return float(self.s[i0 + k] + u[k] * (self.s[i0 + k + 1] - self.s[i0 + k]))
-
-    def point(self, s: float) -> tuple[float, float]:
-        return float(np.interp(s, self.s, self.x)), float(np.interp(s, self.s, self.y))
-
-
 class PlanFollower:
     """The driver of :func:`compare.sim.simulate` for one plan, evaluated at any state and time.
 
@@ -285,9 +261,9 @@ class PlanFollower:
         a = vehicle.rear_axle_to_centre if rear_axle_to_centre is None else rear_axle_to_centre
         ext = follower.lookahead_max + 5.0
         self.s_plan = plan.arclength
-        self.centre_path = _Path(plan.x, plan.y, float(plan.theta[-1]), ext)
+        self.centre_path = PolylinePath.build(plan.x, plan.y, float(plan.theta[-1]), ext)
         rx, ry = plan.x - a * np.cos(plan.theta), plan.y - a * np.sin(plan.theta)
-        self.rear_path = _Path(rx, ry, float(plan.theta[-1]), ext)
+        self.rear_path = PolylinePath.build(rx, ry, float(plan.theta[-1]), ext)
         self.s_rear_plan = self.rear_path.s[: plan.n]
         tm = 0.5 * (plan.t[:-1] + plan.t[1:])
         v = plan.speeds

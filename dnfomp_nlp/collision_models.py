@@ -195,7 +195,6 @@ class FactoredField(CollisionModel):
         self._set_world(scenario, initial)
         self.n_slots = max(1, len(self.slots)) if scenario.moving_obstacles else 0
         self.escaping = False  # a round collided: the rounds after it use fc.escape_softplus_beta
-        self._rebuild = False
         self._config = config
 
     def _set_world(self, scenario, route: np.ndarray) -> None:
@@ -273,9 +272,9 @@ class FactoredField(CollisionModel):
         return build_nlp(problem, weights, fn, config.nlp, field_params=self.params())
 
     def before_round(self, nlp: Nlp, first: bool) -> Nlp:
-        if self._rebuild:  # the first round after a collision: the same NLP with the wider penalty
-            self._rebuild = False
-            return self.build(nlp.problem, self._config)
+        beta = self._beta()
+        if beta is not None and nlp.weights.softplus_beta != beta:  # switched after a collision
+            return self.build(nlp.problem, self._config)  # the same NLP with the wider penalty
         return nlp.with_field_params(self.params())
 
     def adapt(self, poses: np.ndarray, report: CollisionReport) -> bool:
@@ -289,7 +288,7 @@ class FactoredField(CollisionModel):
         what = (report.first_collision or {}).get("what", "")
         switched = not self.escaping and self.fc.escape_softplus_beta not in (None, self.fc.softplus_beta)
         if switched:  # the rounds from now on use the wider penalty (and the growth below)
-            self.escaping = self._rebuild = True
+            self.escaping = True
         return self._grow(what) or switched
 
     def _grow(self, what: str) -> bool:
@@ -308,7 +307,6 @@ class FactoredField(CollisionModel):
     def fork(self) -> CollisionModel:
         twin = super().fork()
         twin.growth = dict(self.growth)
-        twin._rebuild = False
         return twin
 
     def retarget(self, scenario, guarded, route: np.ndarray) -> bool:
