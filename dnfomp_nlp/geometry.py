@@ -476,6 +476,29 @@ class CollisionReport:
     n_checked: int
 
 
+def _first_hit(scenario, tr, p: np.ndarray, include_moving: bool) -> dict | None:
+    """The first of the dense poses ``p`` (K, 4) of trajectory ``tr`` that collides, as a dict (index,
+    segment of ``tr``, t, x, y, theta, what), or None."""
+    masks = component_masks(scenario, p, include_moving=include_moving)
+    any_hit = np.zeros(p.shape[0], dtype=bool)
+    for m in masks.values():
+        any_hit |= m
+    if not np.any(any_hit):
+        return None
+    i = int(np.argmax(any_hit))
+    what = next(k for k, m in masks.items() if m[i])
+    seg = int(np.clip(np.searchsorted(tr.t, p[i, 3], side="right") - 1, 0, tr.n - 2))
+    return {"index": i, "segment": seg, "t": float(p[i, 3]), "x": float(p[i, 0]), "y": float(p[i, 1]),
+            "theta": float(p[i, 2]), "what": what}
+
+
+def first_collision(scenario, traj, max_ds: float = 0.25, max_dt: float = 0.05) -> dict | None:
+    """Where a Trajectory first collides, on ``check_trajectory``'s sampling (None: collision-free);
+    ``check_trajectory`` without the clearances."""
+    p = traj.densified(max_ds=max_ds, max_dt=max_dt).poses
+    return _first_hit(scenario, traj, p, True)
+
+
 def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float = 0.25,
                      max_dt: float = 0.05) -> CollisionReport:
     """Check a trajectory's poses and sub-steps at most ``max_ds`` m and ``max_dt`` s apart.
@@ -485,19 +508,8 @@ def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float 
     from dnfomp_nlp.trajectory import Trajectory
 
     tr = traj if isinstance(traj, Trajectory) else Trajectory.from_poses(traj)
-    dense = tr.densified(max_ds=max_ds, max_dt=max_dt)
-    p = dense.poses
-    masks = component_masks(scenario, p, include_moving=include_moving)
-    any_hit = np.zeros(p.shape[0], dtype=bool)
-    for m in masks.values():
-        any_hit |= m
-    first = None
-    if np.any(any_hit):
-        i = int(np.argmax(any_hit))
-        what = next(k for k, m in masks.items() if m[i])
-        seg = int(np.clip(np.searchsorted(tr.t, p[i, 3], side="right") - 1, 0, tr.n - 2))
-        first = {"index": i, "segment": seg, "t": float(p[i, 3]), "x": float(p[i, 0]), "y": float(p[i, 1]),
-                 "theta": float(p[i, 2]), "what": what}
+    p = tr.densified(max_ds=max_ds, max_dt=max_dt).poses
+    first = _first_hit(scenario, tr, p, include_moving)
     return CollisionReport(
         collision_free=first is None,
         first_collision=first,

@@ -40,7 +40,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from dnfomp_nlp.geometry import collision_mask
+from dnfomp_nlp.geometry import collision_mask, first_collision
 from dnfomp_nlp.initial_path import time_profile
 from dnfomp_nlp.scenario import Scenario
 from dnfomp_nlp.trajectory import Trajectory
@@ -617,9 +617,9 @@ def avoiding_profile(scenario: Scenario, path: Trajectory, config: SpeedProfileC
     ``margin_free`` (bool: the search found a profile with no time in collision with the grown
     footprint), ``collision_s`` (time in collision in the search's model, s), ``arrival_s``,
     ``delay_s`` (arrival minus the desired-speed profile's arrival, s), ``in_window`` (None without
-    a goal time window), ``first_collision`` (None or dict t, x, y, what), ``seconds`` (wall time of
-    the whole call), ``occupancy_s``, ``search_s``, ``verify_s``, ``dt`` (s), ``states`` (lattice
-    states per step), ``message`` (str).
+    a goal time window), ``first_collision`` (None or ``geometry.first_collision``'s dict: t, x, y,
+    what, ...), ``seconds`` (wall time of the whole call), ``occupancy_s``, ``search_s``,
+    ``verify_s``, ``dt`` (s), ``states`` (lattice states per step), ``message`` (str).
     """
     t_start = time.perf_counter()
     cfg = _config(config, options)
@@ -645,7 +645,7 @@ def avoiding_profile(scenario: Scenario, path: Trajectory, config: SpeedProfileC
     out = Trajectory(path.x, path.y, path.theta, times)
     blocked_s = _blocked_time(pieces, occ, lat, stations)
     t1 = time.perf_counter()
-    first = _first_collision(scenario, out)
+    first = first_collision(scenario, out)
     t_verify = time.perf_counter() - t1
     arrival = float(times[-1])
     in_window = None
@@ -695,20 +695,6 @@ def _blocked_time(pieces: _Pieces, occ: _Occupancy, lat: _Lattice, stations: np.
             if cnt is not None and cnt[seg[1] + 1] - cnt[seg[0]] > 0:
                 total[i] += lat.dt
     return total
-
-
-def _first_collision(scenario: Scenario, traj: Trajectory) -> dict | None:
-    """None, or where the trajectory first collides (exact test, check_trajectory's sampling)."""
-    from dnfomp_nlp.geometry import collision_reasons
-
-    dense = traj.densified(max_ds=0.25, max_dt=0.05).poses
-    hit = collision_mask(scenario, dense)
-    if not hit.any():
-        return None
-    i = int(np.argmax(hit))
-    what = collision_reasons(scenario, dense[i : i + 1])
-    return {"t": float(dense[i, 3]), "x": float(dense[i, 0]), "y": float(dense[i, 1]),
-            "what": what[0] if what else "?"}
 
 
 def _message(info: dict, scenario: Scenario) -> str:
