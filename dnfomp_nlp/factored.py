@@ -80,6 +80,13 @@ class FactoredConfig:
     cold, 20/20 replans, as beta 1 did (scripts/commonroad_report.py --set
     factored.softplus_beta=..., scripts/bench_robustness.py --set ..., scripts/bench_factored.py
     --factored ...).
+    pair_cutoff, pair_band (m), pair_far_logit (logit units): the pair field's far field. Once the
+    two rectangles are surely more than pair_cutoff apart (centre distance beyond both
+    half-diagonals plus pair_cutoff) the pair logit is blended over pair_band m into the constant
+    pair_far_logit (quintic smoothstep: twice differentiable) and is that constant further out, so
+    the network runs only near each obstacle (``field.factored_export.far_weight``). -8 is the
+    shipped pair field's training target there (its clip_free); its outputs beyond 2 m lie in
+    [-8.3, -7.4], where softplus_3 is below 1e-10. None: the network at every pose and slot.
     escape_softplus_beta: the beta of the rounds after one whose plan collided (None: keep
     softplus_beta). A narrow penalty converges well in dense traffic but gives a plan that overlaps
     a car little reason to leave it; beta 1 spreads the penalty over 0.25 m. Measured: the CommonRoad
@@ -100,6 +107,9 @@ class FactoredConfig:
     softplus_beta: float | None = 3.0
     escape_softplus_beta: float | None = 1.0
     field_form: str = "callback"
+    pair_cutoff: float | None = 2.0
+    pair_band: float = 1.0
+    pair_far_logit: float = -8.0
 
     def __post_init__(self) -> None:
         if self.field_form not in FIELD_FORMS:
@@ -117,6 +127,10 @@ class FactoredConfig:
             raise ValueError(f"softplus_beta must be positive or None, got {self.softplus_beta}")
         if not self.horizon_pad >= 0:
             raise ValueError(f"horizon_pad must be >= 0, got {self.horizon_pad}")
+        if self.pair_cutoff is not None and not self.pair_cutoff >= 0:
+            raise ValueError(f"pair_cutoff must be >= 0 m or None, got {self.pair_cutoff}")
+        if not self.pair_band > 0:
+            raise ValueError(f"pair_band must be positive (m), got {self.pair_band}")
 
 
 #: what :class:`FootprintDistance` computes, in the map-field cache key (change it with the definition)
@@ -370,7 +384,19 @@ def field_function(
             b = config.gate_sharpness
             window = 1 / (1 + ca.exp(-b * (pts[3, :] - t0))) / (1 + ca.exp(-b * (t1 - pts[3, :])))
             gates.append(config.gate_depth * (1 - window))
-        logits.append(pair_fn(ca.horzcat(*rel)) - ca.horzcat(*gates))
+        from field.factored_export import far_blend_casadi
+
+        inputs = ca.horzcat(*rel)
+        net = pair_fn(inputs)
+        if config.pair_cutoff is not None:
+            ego_half = 0.5 * math.hypot(*ego_size)
+            reach = ca.horzcat(
+                *(ca.repmat(0.5 * ca.sqrt(r[3, 0] ** 2 + r[4, 0] ** 2) + ego_half, 1, k) for r in rel)
+            )
+            dist = ca.sqrt(inputs[0, :] ** 2 + inputs[1, :] ** 2)
+            r0 = reach + config.pair_cutoff
+            net = far_blend_casadi(net, dist, r0, config.pair_band, config.pair_far_logit)
+        logits.append(net - ca.horzcat(*gates))
     fun = ca.Function("factored_field", [pts, q], [ca.horzcat(*logits)], ["P", "q"], ["logits"])
     return keep_alive(fun, map_fn, pair_fn)  # the exports live as long as the composite
 
@@ -399,6 +425,9 @@ def field_callback(
         ego_size=tuple(float(v) for v in ego_size),
         gate_sharpness=float(config.gate_sharpness),
         gate_depth=float(config.gate_depth),
+        pair_cutoff=None if config.pair_cutoff is None else float(config.pair_cutoff),
+        pair_band=float(config.pair_band),
+        far_logit=float(config.pair_far_logit),
     )
     return factored_to_casadi(map_field, pair_field if n_slots else None, layout)
 

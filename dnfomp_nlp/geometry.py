@@ -500,20 +500,27 @@ def first_collision(scenario, traj, max_ds: float = 0.25, max_dt: float = 0.05) 
 
 
 def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float = 0.25,
-                     max_dt: float = 0.05) -> CollisionReport:
+                     max_dt: float = 0.05, clearances: bool = True) -> CollisionReport:
     """Check a trajectory's poses and sub-steps at most ``max_ds`` m and ``max_dt`` s apart.
 
-    ``traj`` is a Trajectory or a (N, 4) pose array.
+    ``traj`` is a Trajectory or a (N, 4) pose array. clearances: also the smallest clearances (m) to
+    the static map and the moving obstacles; False leaves them NaN (the verdict is the same: the
+    exact static clearance is most of the check's time, 13 of 15 ms on a 60 m plan, and a planner's
+    rounds need only the verdict and the first collision).
     """
     from dnfomp_nlp.trajectory import Trajectory
 
     tr = traj if isinstance(traj, Trajectory) else Trajectory.from_poses(traj)
     p = tr.densified(max_ds=max_ds, max_dt=max_dt).poses
     first = _first_hit(scenario, tr, p, include_moving)
+    static = moving = float("nan")
+    if clearances:
+        static = _min_static_clearance(_static(scenario), p)
+        moving = float(_moving_distances(scenario, p, include_moving).min())
     return CollisionReport(
         collision_free=first is None,
         first_collision=first,
-        min_clearance_static=_min_static_clearance(_static(scenario), p),
-        min_clearance_moving=float(_moving_distances(scenario, p, include_moving).min()),
+        min_clearance_static=static,
+        min_clearance_moving=moving,
         n_checked=int(p.shape[0]),
     )

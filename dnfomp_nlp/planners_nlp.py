@@ -246,13 +246,14 @@ def _at_trust_bound(nlp: Nlp, z: np.ndarray, tol: float = 1e-5) -> bool:
     return bool(np.any(lo | hi))
 
 
-def verify_on_clock(scenario, poses: np.ndarray, t0: float) -> CollisionReport:
-    """The exact check of plan poses (N, 4) whose clock starts at ``t0`` on the scenario's clock."""
+def verify_on_clock(scenario, poses: np.ndarray, t0: float, clearances: bool = True) -> CollisionReport:
+    """The exact check of plan poses (N, 4) whose clock starts at ``t0`` on the scenario's clock
+    (clearances: see ``geometry.check_trajectory``)."""
     if t0 == 0.0:
-        return check_trajectory(scenario, poses)
+        return check_trajectory(scenario, poses, clearances=clearances)
     shifted = np.array(poses, dtype=float)
     shifted[:, 3] += t0
-    return check_trajectory(scenario, shifted)
+    return check_trajectory(scenario, shifted, clearances=clearances)
 
 
 def times_ok(poses: np.ndarray) -> bool:
@@ -290,8 +291,8 @@ def solve_round(
     started = t0 - t_start
     timings.solve += time.perf_counter() - t0
     t0 = time.perf_counter()
-    report = (
-        verify_on_clock(state.guarded, res.poses, state.problem.t0)
+    report = (  # the verdict and the first collision; the plan's clearances come with its verification
+        verify_on_clock(state.guarded, res.poses, state.problem.t0, clearances=False)
         if times_ok(res.poses)
         else disorder(res.poses)
     )

@@ -37,6 +37,7 @@ Like the fast export, the callbacks work in MX graphs only and are pinned for th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -58,6 +59,11 @@ class FactoredLayout:
     k: columns of P (poses); n_slots: obstacle slots M (0: the map field only); grid: the obstacle
     clock's sample times (s, increasing, at least 2 when n_slots > 0); ego_size: (length, width) m the
     pair field sees; gate_sharpness b (1/s) and gate_depth (logit units) of the existence gate.
+    pair_cutoff, pair_band (m), far_logit (logit units): the far field (:func:`far_weight`). Where the
+    centres are more than ``reach + pair_cutoff`` apart (reach: the two half-diagonals, so the
+    rectangles are at least pair_cutoff apart), the pair logit is blended over ``pair_band`` m into
+    the constant far_logit and beyond that is that constant, so the network is evaluated only near
+    the obstacle. None: the network everywhere.
     """
 
     k: int
@@ -66,6 +72,9 @@ class FactoredLayout:
     ego_size: tuple[float, float]
     gate_sharpness: float
     gate_depth: float
+    pair_cutoff: float | None = None
+    pair_band: float = 1.0
+    far_logit: float = -8.0
 
     def __post_init__(self) -> None:
         if isinstance(self.k, bool) or int(self.k) != self.k or self.k < 1:
@@ -79,6 +88,8 @@ class FactoredLayout:
             raise ValueError(f"ego_size must be (length, width) > 0 m, got {self.ego_size}")
         if not (self.gate_sharpness > 0 and self.gate_depth > 0):
             raise ValueError("gate_sharpness and gate_depth must be positive")
+        if self.pair_cutoff is not None and not (self.pair_cutoff >= 0 and self.pair_band > 0):
+            raise ValueError("pair_cutoff must be >= 0 m (or None) and pair_band > 0 m")
 
     @property
     def n_grid(self) -> int:
@@ -186,6 +197,62 @@ def existence_gate(t: np.ndarray, start: np.ndarray, end: np.ndarray, sharpness:
     return Gate(depth * (1.0 - w), -depth * dw, -depth * d2w)
 
 
+def far_weight(d: np.ndarray, r0: np.ndarray, band: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The network's weight ``w`` in the far-field blend ``F = c + w (F_net - c)`` and dw/dd, d2w/dd2.
+
+    d: centre distances (m); r0: where the blend starts (m, broadcast to d). ``w = 1 - S(s)``,
+    ``s = (d - r0) / band`` clipped to [0, 1], S the quintic smoothstep ``s^3 (10 - 15 s + 6 s^2)``,
+    whose first and second derivatives vanish at both ends: F stays twice continuously
+    differentiable. The shipped pair field is within [-8.3, -7.4] once the rectangles are 2 m apart
+    (400k random sizes and poses), next to its training target's clip of -8 there.
+    """
+    s = np.clip((d - r0) / band, 0.0, 1.0)
+    w = 1.0 - s * s * s * (10.0 + s * (6.0 * s - 15.0))
+    dw = -30.0 * s * s * (1.0 - s) ** 2 / band
+    d2w = -60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (band * band)
+    return w, dw, d2w
+
+
+def far_blend_casadi(net, dist, r0, band: float, far: float):
+    """``far + w (net - far)`` with :func:`far_weight`'s w, on CasADi expressions (element-wise)."""
+    s = ca.fmin(ca.fmax((dist - r0) / band, 0), 1)
+    return far + (1 - s * s * s * (10 + s * (6 * s - 15))) * (net - far)
+
+
+@dataclass(frozen=True)
+class _Blend:
+    """The far-field blend at the network's samples (n,): the network's values and its weight."""
+
+    net: np.ndarray  # F_net (n,)
+    w: np.ndarray
+    dw: np.ndarray
+    d2w: np.ndarray
+    n: np.ndarray  # (n, 2): d d / d (dx, dy), the unit vector
+    dist: np.ndarray  # (n,)
+
+
+def _blend_grad(b: _Blend, g: np.ndarray, c: float) -> np.ndarray:
+    """(n, 3) gradient of ``c + w (F_net - c)`` from the network's gradient g (n, 3)."""
+    out = g * b.w[:, None]
+    out[:, :2] += ((b.net - c) * b.dw)[:, None] * b.n
+    return out
+
+
+def _blend_hess(b: _Blend, g: np.ndarray, h: np.ndarray, c: float) -> np.ndarray:
+    """(n, 3, 3) Hessian of ``c + w (F_net - c)`` from the network's gradient g and Hessian h."""
+    out = h * b.w[:, None, None]
+    outer = b.dw[:, None, None] * (b.n[:, :, None] * g[:, None, :2])  # dw n g' on (dx, dy) rows
+    out[:, :2, :2] += outer + np.swapaxes(outer, 1, 2)
+    cross = b.dw[:, None] * b.n * g[:, 2:3]  # d2 / d(dx, dy) d dtheta
+    out[:, :2, 2] += cross
+    out[:, 2, :2] += cross
+    nn = b.n[:, :, None] * b.n[:, None, :]
+    # the distance's Hessian; it only counts in the band (dw = 0 elsewhere), where d > 0
+    curv = (np.eye(2)[None] - nn) / np.maximum(b.dist, 1e-9)[:, None, None]
+    out[:, :2, :2] += ((b.net - c) * b.d2w)[:, None, None] * nn + ((b.net - c) * b.dw)[:, None, None] * curv
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # numerics
 
@@ -199,7 +266,9 @@ class _Point:
     pose: np.ndarray | None  # (M, k, 3)
     rate: np.ndarray | None
     gate: Gate | None
-    pair_x: np.ndarray | None  # (M k, 7) pair-field inputs, slot-major
+    pair_x: np.ndarray | None  # (n, 7) pair-field inputs of the evaluated samples
+    live: np.ndarray | None  # (n,) their flat indices into the (M k) slot-major samples
+    blend: _Blend | None  # the far-field blend at them (None: no cutoff)
     map_fwd: object
     pair_fwd: object
     value: np.ndarray  # (m,)
@@ -224,6 +293,7 @@ class FactoredEvaluator:
         self._first: tuple[np.ndarray, np.ndarray] | None = None
         self._blocks: np.ndarray | None = None
         self._pair_fo = self._map_fo = self._rel = None
+        self._pair_grad: np.ndarray | None = None
 
     # -- inputs -------------------------------------------------------------------------------
     def _check(self, pts: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,7 +322,7 @@ class FactoredEvaluator:
         lay = self.layout
         map_fwd = forward(self.map_ff, pts[:, :3])
         parts = [map_fwd.value + q[0]]
-        pose = rate = gate = pair_x = pair_fwd = None
+        pose = rate = gate = pair_x = pair_fwd = live = blend = None
         if lay.n_slots:
             values, sizes, start, end = self._slots(q)
             pose, rate = obstacle_track(self.grid, values, pts[:, 3])
@@ -263,13 +333,33 @@ class FactoredEvaluator:
             pair_x[..., 3:5] = sizes[:, None, :]
             pair_x[..., 5:7] = lay.ego_size
             pair_x = pair_x.reshape(m * k, 7)
-            pair_fwd = forward(self.pair_ff, pair_x)
+            pair = np.full(m * k, lay.far_logit)
+            if lay.pair_cutoff is None:
+                live = np.arange(m * k)
+            else:
+                reach = 0.5 * (np.hypot(sizes[:, 0], sizes[:, 1]) + math.hypot(*lay.ego_size))
+                r0 = np.repeat(reach + lay.pair_cutoff, k)
+                dist = np.hypot(pair_x[:, 0], pair_x[:, 1])
+                live = np.flatnonzero(dist < r0 + lay.pair_band)
+                pair_x = pair_x[live]
+            if live.size:
+                pair_fwd = forward(self.pair_ff, pair_x)
+                pair[live] = pair_fwd.value
+                if lay.pair_cutoff is not None:
+                    d = dist[live]
+                    w, dw, d2w = far_weight(d, r0[live], lay.pair_band)
+                    unit = pair_x[:, :2] / np.maximum(d, 1e-12)[:, None]
+                    blend = _Blend(pair_fwd.value, w, dw, d2w, unit, d)
+                    pair[live] = lay.far_logit + w * (pair_fwd.value - lay.far_logit)
             gate = existence_gate(pts[:, 3], start, end, lay.gate_sharpness, lay.gate_depth)
-            parts.append(pair_fwd.value - gate.value.reshape(-1))
+            parts.append(pair - gate.value.reshape(-1))
         value = np.concatenate(parts)
         self._key = key
-        self._point = _Point(pts, float(q[0]), pose, rate, gate, pair_x, map_fwd, pair_fwd, value)
+        self._point = _Point(
+            pts, float(q[0]), pose, rate, gate, pair_x, live, blend, map_fwd, pair_fwd, value
+        )
         self._first = self._blocks = self._pair_fo = self._map_fo = self._rel = None
+        self._pair_grad = None
         return self._point
 
     # -- passes -------------------------------------------------------------------------------
@@ -288,8 +378,12 @@ class FactoredEvaluator:
         grads[0, :, :3] = self._map_fo.grad
         if lay.n_slots:
             self._rel = relative_pose(pt.pts, pt.pose, pt.rate)
-            self._pair_fo = first_order(self.pair_ff, pt.pair_x, pt.pair_fwd)
-            gp = self._pair_fo.grad.reshape(lay.n_slots, lay.k, 3)
+            gp = np.zeros((lay.n_slots * lay.k, 3))
+            if pt.live.size:
+                self._pair_fo = first_order(self.pair_ff, pt.pair_x, pt.pair_fwd)
+                g = self._pair_fo.grad
+                gp[pt.live] = g if pt.blend is None else _blend_grad(pt.blend, g, lay.far_logit)
+            self._pair_grad = gp = gp.reshape(lay.n_slots, lay.k, 3)
             grads[1:] = np.einsum("mka,mkav->mkv", gp, self._rel.ju)
             grads[1:, :, 3] -= pt.gate.d1
         self._first = (pt.value, grads)
@@ -305,8 +399,14 @@ class FactoredEvaluator:
         out[0, :, :3, :3] = second_order(self.map_ff, self._map_fo)
         if lay.n_slots:
             m, k = lay.n_slots, lay.k
-            hp = second_order(self.pair_ff, self._pair_fo).reshape(m, k, 3, 3)
-            gp = self._pair_fo.grad.reshape(m, k, 3)
+            hp = np.zeros((m * k, 3, 3))
+            if pt.live.size:
+                h = second_order(self.pair_ff, self._pair_fo)
+                if pt.blend is not None:
+                    h = _blend_hess(pt.blend, self._pair_fo.grad, h, lay.far_logit)
+                hp[pt.live] = h
+            hp = hp.reshape(m, k, 3, 3)
+            gp = self._pair_grad
             ju = self._rel.ju
             hv = np.swapaxes(ju, -1, -2) @ (hp @ ju)  # Ju' Hp Ju (a 3-operand einsum: 10x slower)
             xt, yt, tt, xt2, yt2, tt2 = self._rel.d2

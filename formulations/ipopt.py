@@ -148,6 +148,8 @@ def _solver(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[ca.Function, _Re
             # our own Hessian: the analytic part's SX Hessian plus J_P' H_field J_P; CasADi's generic
             # one through the MX graph took ~5.7 ms a call (this ~2 ms) and 0.3 s to build
             opts["hess_lag"] = nlp.hess_lag_fn
+        if nlp.jac_g_fn is not None:
+            opts["jac_g"] = nlp.jac_g_fn
         rec = _Recorder(nlp.nz, nlp.ng, keep_points=config.record_iterates)  # also the Ctrl-C check
         opts["iteration_callback"] = rec
         problem = {"x": nlp.z, "p": nlp.p_sym, "f": nlp.f_expr, "g": nlp.g_expr}

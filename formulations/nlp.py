@@ -140,6 +140,7 @@ class AnalyticPart:
     functions: ca.Function  # (z, p) -> (f, g, r, P): smooth objective, constraints, LS residual, points
     jac_r: ca.Function  # (z, p) -> dr/dz (sparse)
     hess_lag: ca.Function  # (z, p, lam_f, lam_g) -> Hessian of lam_f f + lam_g' g of the analytic part
+    jac_g: ca.Function  # (z, p) -> dg/dz of the analytic constraints (sparse)
     jac_p: ca.Function  # (z, p) -> d vec(P) / dz (sparse; P is piecewise linear in z)
     g_slices: dict[str, slice]
     n_field_points: int
@@ -220,6 +221,7 @@ class Nlp:
     field_fn: Any = None
     field_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
     hess_lag_fn: Any = None  # (x, p, lam_f, lam_g) -> triu Hessian of the Lagrangian, for IPOPT's hess_lag
+    jac_g_fn: Any = None  # (x, p) -> (g, dg/dx), for IPOPT's jac_g
     cache: dict[str, Any] = field(default_factory=dict)  # derived Functions and solver instances
 
     weights = property(lambda self: self.analytic.weights)
@@ -267,6 +269,8 @@ class Nlp:
 
     @property
     def jac_g(self) -> ca.Function:
+        if self.jac_g_fn is not None:
+            return self._fn("jac_g", lambda: self.jac_g_fn(self.z, self.p_sym)[1])
         return self._fn("jac_g", lambda: ca.jacobian(self.g_expr, self.z))
 
     @property
@@ -451,7 +455,10 @@ def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> Ana
         functions=ca.Function("analytic", [zs, ps], [f_sx, g_sx, r_sx, pts], ["z", "p"],
                               ["f", "g", "r", "P"]),
         jac_r=ca.Function("jac_r", [zs, ps], [ca.jacobian(r_sx, zs)]),
-        hess_lag=ca.Function("hess_lag_analytic", [zs, ps, lam_f, lam_g], [hess_sx]),
+        # common subexpressions merged: 81k -> 62k instructions, a quarter off each IPOPT iteration's
+        # analytic Hessian (crossing, N = 100)
+        hess_lag=ca.Function("hess_lag_analytic", [zs, ps, lam_f, lam_g], [hess_sx], {"cse": True}),
+        jac_g=ca.Function("jac_g_analytic", [zs, ps], [ca.jacobian(g_sx, zs)]),
         jac_p=ca.Function("jac_p", [zs, ps], [ca.jacobian(ca.vec(pts), zs)]),
         g_slices=slices,
         n_field_points=k,
@@ -559,6 +566,7 @@ def build_nlp(
     pa, q = p_all[:n_a], p_all[n_a:]
     f_ls, g_an, _, p_mx = analytic.functions(z, pa)
     f_expr, g_parts = f_ls, [g_an]
+    jac_parts = [analytic.jac_g(z, pa)]
     jr = analytic.jac_r(z, pa)
     h_gn = ca.mtimes(jr.T, jr)
     slices = dict(analytic.g_slices)
@@ -582,6 +590,7 @@ def build_nlp(
             h_gn = h_gn + ca.mtimes(jf.T, ca.mtimes(ca.diag(c * beta * sig * (1 - sig)), jf))
         else:
             g_parts.append(logits)
+            jac_parts.append(ca.jacobian(logits, z))
             slices["collision"] = slice(n_an, n_an + m)
             lbg.append(np.full(m, -np.inf))
             ubg.append(np.full(m, -float(config.collision_margin)))
@@ -611,5 +620,11 @@ def build_nlp(
         hess_lag_fn=ca.Function(
             "hess_lag", [z, p_all, lam_f, lam_g], [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"],
             ["triu_hess_gamma_x_x"],
+        ),
+        # the analytic block's Jacobian from its own SX function: CasADi's AD through the MX call
+        # evaluated the SX function's forward derivatives in many directions (0.95 ms a call against
+        # 0.15 ms, crossing, N = 100)
+        jac_g_fn=ca.Function(
+            "jac_g", [z, p_all], [ca.vertcat(*g_parts), ca.vertcat(*jac_parts)], ["x", "p"], ["g", "jac_g_x"]
         ),
     )

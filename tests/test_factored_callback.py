@@ -4,6 +4,7 @@ the callback's own weighted blocks equal to CasADi's AD through that graph."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import casadi as ca
@@ -101,6 +102,49 @@ def test_values_jacobian_and_hessian_blocks_equal_the_mx_graph(fields, form):
         jac = ref[1]
         assert np.count_nonzero(jac[:k, 3::4]) == 0  # the map group does not depend on t
         assert np.count_nonzero(jac[k:, 3::4]) > 0  # the slots do, through the track and the gate
+
+
+def _rings(k: int, car: MovingObstacle, radii: np.ndarray, seed: int) -> np.ndarray:
+    """(4, k) poses at the given centre distances (m) from the car at their times, any heading."""
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(0.5, 11.5, k)
+    centre = car.pose_at(t)
+    a = rng.uniform(0, 2 * math.pi, k)
+    return np.c_[centre[:, 0] + radii * np.cos(a), centre[:, 1] + radii * np.sin(a),
+                 rng.uniform(-4.0, 4.0, k), t].T
+
+
+@pytest.mark.parametrize("form", ["fast", "plain"])
+def test_the_far_field_blend_is_the_same_in_both_forms_and_exact_near_the_car(fields, form):
+    """Poses from inside the car to well beyond the blend band (``pair_cutoff``): the callback, which
+    evaluates the pair network only at poses inside the band's outer edge, equals the MX graph, which
+    evaluates it everywhere and blends, to 1e-9 in values, Jacobian and Hessian; inside the band's
+    inner edge both are the network itself, beyond its outer edge the constant far logit."""
+    car = _car()
+    reach = 0.5 * (math.hypot(car.length, car.width) + math.hypot(*EGO))
+    r0, r1 = reach + CONFIG.pair_cutoff, reach + CONFIG.pair_cutoff + CONFIG.pair_band
+    radii = np.r_[np.linspace(0.05, r0 - 0.01, 10), np.linspace(r0 + 0.02, r1 - 0.02, 12),
+                  np.linspace(r1 + 0.01, r1 + 10.0, 8)]
+    k = radii.size
+    q = _q([car], 1)
+    mx, cb = _both(fields, k, 1, form)
+    w = np.random.default_rng(7).normal(size=2 * k)
+    pts = _rings(k, car, radii, 8)
+    ours = _dense(_derivatives(cb, k, q.size, w)(pts, q))
+    ref = _dense(_derivatives(mx, k, q.size, w)(pts, q))
+    for a, b in zip(ours, ref, strict=True):
+        _close(a, b)
+    uncut = factored.field_callback(*fields, k, 1, GRID, EGO, dataclasses.replace(CONFIG, pair_cutoff=None))
+    plain = np.asarray(uncut(pts, q)).ravel()[k:]
+    blended = ours[0].ravel()[k:]
+    gate = existence_gate(pts[3], np.array([-1e9]), np.array([1e9]), CONFIG.gate_sharpness,
+                          CONFIG.gate_depth).value.ravel()
+    near, band, far = radii < r0, (radii > r0) & (radii < r1), radii > r1
+    np.testing.assert_allclose(blended[near], plain[near], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(blended[far] + gate[far], CONFIG.pair_far_logit, rtol=0, atol=1e-12)
+    gap = np.abs(plain[band] + gate[band] - CONFIG.pair_far_logit)  # the network's own distance to c
+    assert np.all(np.abs(blended[band] - plain[band]) <= gap)
+    assert np.count_nonzero(ours[1][k:][:, 4 * np.flatnonzero(far)]) == 0  # no pose derivative far away
 
 
 def test_weighted_hessian_is_the_hessian_of_a_sum_of_functions_of_the_logits(fields):

@@ -141,6 +141,12 @@ def test_check_trajectory_finds_planted_collisions():
     assert not collision_mask(sc.with_moving_obstacles([car2]), coarse.poses).any()
     rep = check_trajectory(sc.with_moving_obstacles([car2]), coarse)
     assert rep.first_collision["what"] == "moving:0" and rep.first_collision["segment"] == 0
+    # without the clearances: the same verdict and first collision, the clearances not computed
+    for world, traj in ((sc, tr), (sc, free), (sc2, free), (sc.with_moving_obstacles([car2]), coarse)):
+        full, bare = check_trajectory(world, traj), check_trajectory(world, traj, clearances=False)
+        assert (bare.collision_free, bare.first_collision, bare.n_checked) == (
+            full.collision_free, full.first_collision, full.n_checked)
+        assert math.isnan(bare.min_clearance_static) and math.isnan(bare.min_clearance_moving)
 
 
 def test_rect_rect_touching_and_rotated():

@@ -201,6 +201,20 @@ def test_hand_built_lagrangian_hessian_matches_casadi_ad(collision, velocity):
         assert np.max(np.abs(ours - ref)) <= 1e-8 * max(1.0, np.max(np.abs(ref)))
 
 
+@pytest.mark.parametrize("collision", ["penalty", "constraint", "none"])
+def test_the_explicit_constraint_jacobian_is_casadis_ad(collision):
+    """IPOPT's jac_g (the analytic block from its own SX function, then the field rows) equals
+    CasADi's AD of the whole constraint vector."""
+    nlp = build(NlpConfig(collision=collision, segment_u=(0.5,)))
+    z = nlp.pack(wiggly_poses(3))
+    g, jac = nlp.jac_g_fn(z, nlp.p_value)
+    ref = ca.Function("ref", [nlp.z, nlp.p_sym], [nlp.g_expr, ca.jacobian(nlp.g_expr, nlp.z)])(z, nlp.p_value)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(ref[0]), rtol=0, atol=1e-12)
+    dense = [np.asarray(ca.densify(j)) for j in (jac, ref[1])]
+    np.testing.assert_allclose(dense[0], dense[1], rtol=0, atol=1e-10)
+    assert jac.size1() == nlp.ng and jac.nnz() > 0
+
+
 def test_acceleration_block_bounds_and_known_value():
     """A straight line whose second half is driven at twice the speed: one jump of dv / mean dt."""
     nlp = build(NlpConfig(collision="none", accel_limit=2.5))
