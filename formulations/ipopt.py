@@ -30,7 +30,11 @@ class IpoptConfig:
     warm_*: the options used when ``solve`` gets warm data (the previous solution and multipliers):
     start near the solution with a small barrier parameter and small bound pushes, so IPOPT does
     not first move the iterate away from the bounds it sits on. mu_init 1e-6 took 3-5 iterations
-    after a small obstacle change where 1e-4 took 5-13 (tests/test_ipopt.py's road, N = 30).
+    after a small obstacle change where 1e-4 took 5-13 (tests/test_ipopt.py's road, N = 30); on the
+    replans of a planner, where a car's new schedule can move the plan far, 1e-4 took the fewest:
+    329 iterations against 360 (1e-6), 349 (1e-5) and 381 (1e-3) over the 7 traffic cases x 3
+    replans (car schedule -0.5 s, +0.5 s, start advanced 1 s), all 21 solved with each; worst case
+    26 against 40 (faster_behind).
     acceptable_*: IPOPT's looser stop ("acceptable" status, not "solved"): all of them must hold for
     acceptable_iter iterations in a row. A ReLU field is piecewise linear, so at a kink the dual
     infeasibility stalls while the iterate no longer moves; a planner can then stop on a stationary
@@ -50,7 +54,7 @@ class IpoptConfig:
     hessian: str = "exact"
     print_level: int = 0
     max_wall_time: float = 10.0
-    warm_mu_init: float = 1e-6
+    warm_mu_init: float = 1e-4
     warm_bound_push: float = 1e-6
     record_iterates: bool = True
 
