@@ -455,9 +455,9 @@ def build_analytic(problem: Problem, weights: Weights, config: NlpConfig) -> Ana
         functions=ca.Function("analytic", [zs, ps], [f_sx, g_sx, r_sx, pts], ["z", "p"],
                               ["f", "g", "r", "P"]),
         jac_r=ca.Function("jac_r", [zs, ps], [ca.jacobian(r_sx, zs)]),
-        # common subexpressions merged: 81k -> 62k instructions, a quarter off each IPOPT iteration's
-        # analytic Hessian (crossing, N = 100)
-        hess_lag=ca.Function("hess_lag_analytic", [zs, ps, lam_f, lam_g], [hess_sx], {"cse": True}),
+        # (CasADi's "cse" option took this Hessian from 81k to 62k instructions, 0.25 ms off an IPOPT
+        # iteration, but 0.32 s more to build: a loss for any NLP solved fewer than ~1300 iterations)
+        hess_lag=ca.Function("hess_lag_analytic", [zs, ps, lam_f, lam_g], [hess_sx]),
         jac_g=ca.Function("jac_g_analytic", [zs, ps], [ca.jacobian(g_sx, zs)]),
         jac_p=ca.Function("jac_p", [zs, ps], [ca.jacobian(ca.vec(pts), zs)]),
         g_slices=slices,
