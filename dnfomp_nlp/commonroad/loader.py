@@ -27,8 +27,9 @@ What the converter does (also in the README):
   lanelet, or the lanelet under the point) when there is no orientation interval or the lane
   direction lies inside it; else the interval's midpoint; else the rectangle's orientation or the
   direction from the start. heading_tolerance: the distance to the nearer end of the orientation
-  interval (less ``HEADING_MARGIN``), pi without one. time: the goal's time-step interval in plan
-  seconds; speed: the velocity interval (clipped at 0).
+  interval (less ``HEADING_MARGIN``), pi without one; the goal heading is given on the branch
+  within pi of the start heading (``goal_branch``: the NLP compares headings unwrapped). time: the
+  goal's time-step interval in plan seconds; speed: the velocity interval (clipped at 0).
 - A goal without a position (only a time interval, e.g. DEU_A9-3_1_T-1): "drive along the road
   safely until then". The target lies on a route along lanelet successors (``route``) at the
   distance the desired speed covers by the end of the time window, the box is the largest one in
@@ -465,7 +466,19 @@ def _goal(problem, network, start: dict, ego: EgoSpec, k0: int, dt: float, road,
         )
     region.update(half_length=hl, half_width=hw, heading_tolerance=tol)
     info.update(goal_state_index=index, goal_states=len(states))
-    return {"x": x, "y": y, "theta": _wrap(theta)}, region, info
+    return {"x": x, "y": y, "theta": goal_branch(theta, start["theta"])}, region, info
+
+
+def goal_branch(goal_theta: float, start_theta: float) -> float:
+    """The goal heading (rad) on the branch within pi of the start heading (rad).
+
+    The NLP's heading is continuous from the start and its goal row bounds ``theta_N - goal_theta``
+    by the tolerance without wrapping, so a goal heading on another branch asks for a turn by 2 pi
+    more or less than the road takes: on USA_Peach-4_8_T-1 (start 1.52, goal -3.11 rad, a left
+    turn of 1.65 rad) the initial path ends at 3.17 rad, pi outside the row's [-6.25, 0.03], and
+    IPOPT drove a loop at the end to meet it, through the oncoming car. Our goal checks wrap.
+    """
+    return float(start_theta) + _wrap(float(goal_theta) - float(start_theta))
 
 
 # --------------------------------------------------------------------------- desired speed
