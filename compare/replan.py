@@ -25,7 +25,10 @@ Three variants per (scenario, seed, deviation), each driven by the same simulate
   because every new prediction costs a field refinement with the per-plan field. A replan that is
   not ``solved`` is not driven: the car keeps its current plan if that is still collision-free against
   the prediction, else takes the new plan if that is, else brakes along its current path if that is;
-  if none is, the one whose first predicted collision comes latest. A warm
+  if none is, the one whose first predicted collision comes latest. The emergency stop is the car's
+  own: its physical braking limit (:func:`compare.vehicle.braking_limit`, 1 g for the CommonRoad
+  car; the NLP's 3 m/s^2 ``accel_limit`` is a comfort bound) through its brake lag, checked where
+  the car will really be, and driven as a brake command held until a replan is driven again. A warm
   replan starts from the planner's last result, a rejected one too; after 3 replans in a row that
   are not solved (``--restart-after``) the next one plans cold from the car's state and time.
   Time is simulated: the car waits while the planner thinks (``--latency``: it drives on with the
@@ -66,6 +69,7 @@ from compare.vehicle import (
     VEHICLE_MODELS,
     DriveLog,
     PlanFollower,
+    braking_limit,
     make_car,
     rear_offset,
 )
@@ -411,7 +415,11 @@ class LoopSettings:
     the car has reached the goal when its centre is in the goal box grown by this much with the
     heading within the goal's tolerance plus this. extra_time [s]: the drive ends this long after the
     first plan's end if the goal is not reached. emergency_decel [m/s^2]: braking along the path
-    when no plan is safe. check_dt [s]: sampling of the driven trajectory for the exact check.
+    when no plan is safe (the brake command, held until a replan is driven again; the car steers
+    along the path); None (default): the simulated car's physical limit
+    (:func:`compare.vehicle.braking_limit`: 1 g for the CommonRoad BMW 320i and the bicycle),
+    delivered through its brake lag (``VehicleParams.accel_time_constant``). check_dt [s]: sampling of
+    the driven trajectory for the exact check.
     restart_after: after this many replans in a row that are not "solved", plan cold from the car's
     state (see :class:`Replanner`; 0: never).
     """
@@ -426,7 +434,7 @@ class LoopSettings:
     goal_tolerance: float = 1.0
     heading_tolerance: float = 0.3
     extra_time: float = 30.0
-    emergency_decel: float = 6.0
+    emergency_decel: float | None = None
     check_dt: float = 0.05
     restart_after: int = 3
 
@@ -444,6 +452,8 @@ class LoopSettings:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")
         for name in ("prediction_horizon", "relevance_radius", "emergency_decel", "check_dt"):
             value = getattr(self, name)
+            if name == "emergency_decel" and value is None:
+                continue
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive, got {value}")
 
@@ -468,15 +478,36 @@ def remainder_from(plan: Trajectory, t: float) -> Trajectory | None:
     return Trajectory.from_poses(np.concatenate([plan.at(np.array([t])), rest], axis=0))
 
 
-def braking_plan(plan: Trajectory, s_from: float, v0: float, t0: float, decel: float) -> Trajectory:
+def stopping_profile(v0: float, u0: float, decel: float, lag: float, dt: float = 0.01
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(tau s, distance m) of a full stop: from speed ``v0`` (m/s) with the brake command ``-decel``
+    (m/s^2) from now on, delivered through the car's first-order lag of time constant ``lag`` (s) from
+    the acceleration ``u0`` (m/s^2) it delivers now (the actuator of :mod:`compare.vehicle`), stepped
+    at ``dt`` until it stands. Road load, which helps, is left out."""
+    v, u, d, k = max(float(v0), 0.0), float(u0), 0.0, 0
+    gain = 1.0 - math.exp(-dt / lag) if lag > 0 else 1.0
+    taus, dists = [0.0], [0.0]
+    while v > 0.0 and k < 100_000:
+        u += (-decel - u) * gain
+        v_new = max(v + u * dt, 0.0)
+        d += 0.5 * (v + v_new) * dt
+        v, k = v_new, k + 1
+        taus.append(k * dt)
+        dists.append(d)
+    return np.asarray(taus), np.asarray(dists)
+
+
+def braking_plan(plan: Trajectory, s_from: float, v0: float, t0: float, decel: float,
+                 lag: float = 0.0, u0: float = 0.0) -> Trajectory:
     """Stop along ``plan``'s path: from arc length ``s_from`` (m) at speed ``v0`` (m/s) and time ``t0``
-    (s), braking at ``decel`` (m/s^2), then standing 5 s."""
+    (s) with a full brake command of ``decel`` (m/s^2) through the lag :func:`stopping_profile`
+    models (``lag`` s, delivering ``u0`` m/s^2 now), then standing 5 s; poses every 0.05 s."""
     s_nodes = plan.arclength
-    t_stop = max(v0, 0.0) / decel
-    tau = np.append(np.arange(0.0, t_stop, 0.1), t_stop)
-    tau = np.append(np.unique(tau), t_stop + 5.0)
-    s = s_from + np.minimum(v0 * tau - 0.5 * decel * tau**2, v0 * v0 / (2.0 * decel))
-    s = np.minimum(s, s_nodes[-1])
+    tau_f, dist_f = stopping_profile(v0, u0, decel, lag)
+    t_stop = float(tau_f[-1])
+    tau = np.unique(np.append(np.arange(0.0, t_stop, 0.05), t_stop))
+    tau = np.append(tau, t_stop + 5.0)
+    s = np.minimum(s_from + np.interp(tau, tau_f, dist_f), s_nodes[-1])
     theta = np.interp(s, s_nodes, np.unwrap(plan.theta))
     return Trajectory(np.interp(s, s_nodes, plan.x), np.interp(s, s_nodes, plan.y), theta, t0 + tau)
 
@@ -603,7 +634,7 @@ def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], curre
     # whose first predicted collision comes latest
     world = rp.world()
     options = [("kept", None, remainder_from(current, t)), ("new_unsolved", res.trajectory, res.trajectory),
-               ("brake", braking_plan(current, driver.along(x, y), car.v, t, s.emergency_decel), None)]
+               ("brake", emergency_stop(current, driver.along(x, y), car, t, s), None)]
     best, best_hit = None, -math.inf
     for name, plan, checked in options:
         traj = checked if checked is not None else plan
@@ -617,6 +648,18 @@ def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], curre
     entry["decision"], plan = best
     entry["predicted_hit"] = None if math.isinf(best_hit) else best_hit
     return entry, plan
+
+
+def emergency_decel(car, s: LoopSettings) -> float:
+    """The emergency brake command, m/s^2: ``s.emergency_decel``, by default the car's own limit."""
+    return braking_limit(car) if s.emergency_decel is None else float(s.emergency_decel)
+
+
+def emergency_stop(current: Trajectory, s_from: float, car, t: float, s: LoopSettings) -> Trajectory:
+    """Where the car goes when it brakes now as hard as :func:`emergency_decel` says, along
+    ``current``'s path from arc length ``s_from`` (m) at time ``t`` (s), through its own brake lag."""
+    return braking_plan(current, s_from, car.v, t, emergency_decel(car, s), car.vehicle.accel_time_constant,
+                        float(car.act.u))
 
 
 def first_hit(world: Scenario, traj: Trajectory) -> float:
@@ -634,6 +677,8 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
     """Drive ``car`` from ``first``'s start toward ``scenario``'s goal. With a ``planner`` (a
     :class:`Replanner` whose planner's last plan is ``first``) replan at ``settings.rate_hz`` from the
     car's state with the prediction of ``truths`` (:func:`predict_obstacle`); else follow ``first``.
+    While the plan driven is an emergency stop (a replan's decision "brake"), the car brakes with
+    :func:`emergency_decel` and steers along the stop's path until a replan is driven again.
 
     The drive ends at the goal (:func:`at_goal`), at a crash (the exact footprint against the true
     world, checked on every state at each tick of the replanning clock) or ``extra_time`` s after
@@ -649,7 +694,11 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
     current, plans = first, [(float(first.t[0]), first)]
     log, replans = DriveLog(), []
     t_cap = float(first.t[-1]) + settings.extra_time
-    next_replan, pending = 0, None  # step index of the next replan; (step, plan) waiting to switch
+    # step index of the next replan; (step, plan, emergency) waiting to switch
+    next_replan, pending = 0, None
+    # an emergency stop is driven as a brake command (steering along its path), not tracked by place:
+    # the position loop would creep on to where the stop profile ends after the car has stopped sooner
+    emergency = False
     reached, crashed, k, checked = False, False, 0, 0
     while True:
         t = float(first.t[0]) + k * dt
@@ -663,6 +712,7 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
             break
         if pending is not None and k >= pending[0]:
             current, driver = pending[1], PlanFollower(pending[1], vehicle, follower, rear_offset(car))
+            emergency = pending[2]
             plans.append((t, current))
             pending = None
         if planner is not None and k >= next_replan and pending is None:
@@ -676,13 +726,17 @@ def closed_loop(scenario: Scenario, first: Trajectory, truths: Sequence[CarTruth
                 if settings.latency and entry["wall_s"] is not None:
                     wait = int(math.ceil(entry["wall_s"] / dt - 1e-9))
                 if new is not None:
+                    brakes = entry["decision"] == "brake"
                     if wait == 0:
                         current, driver = new, PlanFollower(new, vehicle, follower, rear_offset(car))
+                        emergency = brakes
                         plans.append((t, current))
                     else:
-                        pending = (k + wait, new)
+                        pending = (k + wait, new, brakes)
                 next_replan = k + max(every, wait)
         delta, force = driver.command(t, car)
+        if emergency:
+            force = -emergency_decel(car, settings)
         car.step(delta, force, dt, first=k == 0)
         k += 1
     return LoopResult(log, replans, reached and not crashed, float(log.t[-1] - log.t[0]), plans, crashed)

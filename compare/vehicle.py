@@ -146,7 +146,9 @@ class SingleTrackCar:
     v (m/s), yaw psi (rad), yaw rate (rad/s), slip angle at the centre of mass beta (rad). The
     footprint's centre is ``vehicle.rear_axle_to_centre`` ahead of the rear axle (as for the bicycle),
     so ``b - rear_axle_to_centre`` behind the centre of mass. Integrated with RK4, in as many
-    sub-steps as keep the tyre dynamics (fastest eigenvalue about ``|p_ky1| g / v``) stable. Inputs:
+    sub-steps as keep the tyre dynamics stable (:meth:`_stiffness`: the yaw and slip modes' rates
+    grow as 1 / v; the speed is taken at the step's end, a stopping car gets slow within one step).
+    Inputs:
     the steering rate within the car's own steering limits, the longitudinal acceleration = delivered
     force minus road load (the actuator lag and road load of :class:`compare.sim.VehicleParams`;
     throttle and brake caps by the driver).
@@ -161,7 +163,6 @@ class SingleTrackCar:
         self.vehicle, self.vehicle_type = vehicle, vehicle_type
         self.p = commonroad_parameters(vehicle_type, vehicle.wheelbase)
         self.wheelbase = float(self.p.a + self.p.b)
-        self._stiff = abs(float(self.p.tire.p_ky1)) * 9.81  # eigenvalue * speed, 1/s * m/s
         # the driver's own steering limit stays the bicycle's: the plans never ask for more
         self.act = _Actuators(vehicle, min(vehicle.max_steer, float(self.p.steering.max)),
                               float(self.p.steering.v_max))
@@ -204,6 +205,21 @@ class SingleTrackCar:
         """Slip angle at the centre of mass, rad."""
         return float(self.x[6])
 
+    def _stiffness(self, a: float) -> float:
+        """Rate times speed (1/s * m/s) of the fastest of the model's yaw-rate and slip modes at the
+        longitudinal acceleration ``a`` (m/s^2): the diagonal coefficients of ``vehicle_dynamics_st``
+        (they carry the load transfer ``a h``; their 1 / v factor left out); 1.3 times the earlier
+        estimate |p_ky1| g for the BMW 320i. What made a hard stop with the wheels turned blow up
+        (slip angle 1e6 rad below 0.3 m/s) was the sub-step count taken at the step's start speed:
+        braking at 1 g the speed falls 0.1 m/s within a step, the stiffness grows as 1 / v."""
+        p, g = self.p, 9.81
+        lf, lr = float(p.a), float(p.b)
+        mu, c = float(p.tire.p_dy1), -float(p.tire.p_ky1) / float(p.tire.p_dy1)
+        front, rear = g * lr - a * float(p.h_s), g * lf + a * float(p.h_s)
+        yaw = mu * float(p.m) / (float(p.I_z) * (lf + lr)) * (lf**2 * c * abs(front) + lr**2 * c * abs(rear))
+        slip = mu / (lf + lr) * c * (abs(front) + abs(rear))
+        return max(yaw, slip)
+
     def _rhs(self, x: np.ndarray, u: list[float]) -> np.ndarray:
         return np.asarray(self._f(x, u, self.p), dtype=float)
 
@@ -217,7 +233,8 @@ class SingleTrackCar:
         a = u - self.vehicle.road_load(v0)
         if v0 <= 0.0 and a <= 0.0:
             a = 0.0  # standing, brakes on: the model would otherwise roll backwards
-        n_sub = max(1, math.ceil(dt * self._stiff / (max(abs(v0), 0.1) * 2.5)))
+        v_low = max(min(abs(v0), abs(v0) + a * dt), 0.1)  # the model is kinematic below 0.1 m/s
+        n_sub = max(1, math.ceil(dt * self._stiffness(a) / (v_low * 2.0)))
         h = dt / n_sub
         x, inputs = self.x.copy(), [rate, a]
         for _ in range(n_sub):
@@ -325,6 +342,19 @@ class PlanFollower:
         limit = min(veh.max_steer, grip)
         return min(max(delta_cmd, -limit), limit), force
 
+
+
+def braking_limit(car) -> float:
+    """The hardest deceleration (m/s^2, > 0) ``car`` delivers: the driver's brake cap
+    (``VehicleParams.max_brake``, the paper's 1 g) and, for the single-track car, the CommonRoad
+    model's own bound ``longitudinal.a_max`` (``acceleration_constraints`` clips |a| there; 11.5 m/s^2
+    for the BMW 320i), whichever is lower. Road load would add a little; it is left out (it is < 0.1
+    m/s^2 below 20 m/s)."""
+    limit = float(car.vehicle.max_brake)
+    params = getattr(car, "p", None)
+    if params is not None:
+        limit = min(limit, float(params.longitudinal.a_max))
+    return limit
 
 
 def rear_offset(car) -> float:

@@ -189,6 +189,68 @@ def test_the_single_track_car_stops_without_rolling_back():
     assert car.v == 0.0 and 0.0 < car.pose[0] < 1.0
 
 
+def test_the_single_track_car_brakes_at_its_limit_to_a_stop_with_the_wheels_turned():
+    """Regression: the sub-steps were counted at the step's start speed; braking at 1 g the speed falls
+    0.1 m/s within a 10 ms step and the tyre model's 1 / v stiffness blew the slip angle up to 1e6 rad
+    just before the stop (and turned the car on the spot)."""
+    pytest.importorskip("vehiclemodels")
+    from compare.vehicle import SingleTrackCar, braking_limit
+
+    for v0 in (3.0, 11.0):
+        car = SingleTrackCar()
+        car.reset(0.0, 0.0, 0.0, v0)
+        headings = []
+        for k in range(300):
+            car.step(0.1, -braking_limit(car), 0.01, first=k == 0)
+            assert abs(car.slip) < 0.2
+            headings.append(car.pose[2])
+        # it stops; the heading changes by about what the distance driven on 0.1 rad of steering turns
+        stop = v0**2 / (2 * braking_limit(car))
+        assert car.v == 0.0 and 0.0 < car.pose[0] < stop + 0.3 * v0
+        assert abs(headings[-1]) < 1.5 * (stop + 0.3 * v0) * math.tan(0.1) / car.wheelbase
+        assert np.ptp(headings[-50:]) == 0.0  # standing, it does not turn
+
+
+def test_the_braking_limit_is_the_lower_of_the_drivers_cap_and_the_commonroad_model():
+    from compare.sim import VehicleParams
+    from compare.vehicle import braking_limit
+
+    assert braking_limit(KinematicCar(VehicleParams(max_brake=7.0))) == 7.0
+    pytest.importorskip("vehiclemodels")
+    from compare.vehicle import SingleTrackCar
+
+    assert braking_limit(SingleTrackCar()) == pytest.approx(9.81)  # 1 g < the BMW 320i's a_max 11.5
+    assert braking_limit(SingleTrackCar(VehicleParams(max_brake=20.0))) == pytest.approx(11.5)
+
+
+@pytest.mark.parametrize("model", ["kinematic", "st"])
+def test_the_emergency_stop_ends_where_the_car_braking_at_its_limit_stops(model):
+    """The stop the loop checks against the prediction is where the car gets with its brake command at
+    its limit through its brake lag: at most 0.3 m beyond (road load, left out, helps), never short."""
+    if model == "st":
+        pytest.importorskip("vehiclemodels")
+    from compare.replan import LoopSettings, emergency_decel, emergency_stop
+    from compare.vehicle import make_car
+
+    s = np.linspace(0.0, 200.0, 401)
+    path = Trajectory(s, np.zeros_like(s), np.zeros_like(s), s / 11.0)
+    for v0 in (4.0, 11.0):
+        car = make_car(model)
+        car.reset(0.0, 0.0, 0.0, v0)
+        car.step(0.0, 0.0, 0.01, first=True)
+        stop = emergency_stop(path, float(car.pose[0]), car, 0.0, LoopSettings())
+        assert stop.speeds[-1] == pytest.approx(0.0, abs=1e-9)
+        x0 = car.pose[0]
+        for _ in range(600):
+            car.step(0.0, -emergency_decel(car, LoopSettings()), 0.01)
+        driven, planned = car.pose[0] - x0, stop.x[-1] - x0
+        assert car.v == 0.0
+        assert planned - 0.3 <= driven <= planned + 1e-6
+        # a first-order lag tau costs v0 tau - a tau^2 / 2 against an instant brake (once t_stop >> tau)
+        a, tau = emergency_decel(car, LoopSettings()), car.vehicle.accel_time_constant
+        assert planned == pytest.approx(v0**2 / (2 * a) + v0 * tau - 0.5 * a * tau**2, abs=0.15)
+
+
 # ---------------------------------------------------------------------------------------- the loop
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
@@ -339,3 +401,44 @@ def test_a_cold_restart_plans_from_the_car_state_on_the_scenario_clock():
     res2, cold2 = rp.replan(t + 0.1, (*map(float, later[:3]), 9.0), list(scenario.moving_obstacles), False)
     assert not cold2 and res2.trajectory.t[0] == pytest.approx(t + 0.1)
     assert check_trajectory(scenario, res2.trajectory).collision_free == res2.collision_free
+
+
+def test_when_no_replan_is_safe_the_car_stops_at_its_braking_limit_and_holds_the_stop():
+    """The crossing car stops across the ego's lane; the replanner is starved (one IPOPT iteration, one
+    round) so that no replan is solved and the loop's fallback decides: the first plan (kept) would hit
+    the stopped car, so the car brakes with its own limit the first tick it sees the car braking,
+    stops where the emergency stop said, stands while the fallback keeps the stop (the position loop
+    no longer creeps on to the stop profile's end) and is collision-free against the true car."""
+    from compare.replan import LoopSettings, Replanner, closed_loop, true_scenario
+    from compare.vehicle import braking_limit
+    from dnfomp_nlp.planner import Planner
+
+    scenario = small_crossing()
+    first = Planner(scenario, "ipopt", seed=0, n_poses=30).plan().trajectory
+    starved = Planner(scenario, "ipopt", seed=0, n_poses=30, solver={"max_iter": 1}, loop={"n_rounds": 1})
+    starved.plan()
+    # the car brakes at 6 m/s^2 at 3.5 s, 0.2 m into the road, and stands across the ego's lane 2 s
+    dev = Deviation("brake", 0, 4.05, brake_time=3.5, low_speed=0.0, hold=2.0)
+    truths = make_truth(scenario, dev, t_end=60.0)
+    truth = true_scenario(scenario, truths)
+    assert not check_trajectory(truth, first).collision_free  # driven unchanged it hits the car
+    car = KinematicCar()
+    result = closed_loop(scenario, first, truths, car, LoopSettings(),
+                         Replanner(starved, scenario, None, restart_after=0))
+    assert not any(r["status"] == "solved" for r in result.replans)
+    brakes = [r for r in result.replans if r["decision"] == "brake"]
+    assert brakes and brakes[0]["t"] == pytest.approx(3.6)  # the first tick after the car brakes
+    assert brakes[0]["predicted_hit"] is None
+    t, v, x = np.asarray(result.log.t), np.asarray(result.log.v), np.asarray(result.log.x)
+    accel = np.asarray(result.log.accel)
+    stop_plan = next(plan for t_switch, plan in result.plans if t_switch == pytest.approx(3.6))
+    # full braking through the lag (0.25 s): 90 % of the car's limit within 0.6 s
+    assert np.min(accel[(t > 3.6) & (t < 4.2)]) < -0.9 * braking_limit(car)
+    # it stands from its stop until the fallback drives a plan again (no creep)
+    resumed = next(r["t"] for r in result.replans if r["t"] > 3.6 and r["decision"] != "kept")
+    stopped = int(np.argmax((t > 3.6) & (v == 0.0)))
+    standing = (t >= t[stopped]) & (t <= resumed)
+    assert np.all(v[standing] == 0.0) and np.ptp(x[standing]) == 0.0
+    assert x[stopped] == pytest.approx(stop_plan.x[-1], abs=0.3)
+    report = check_trajectory(truth, result.log.trajectory(0.05))
+    assert report.collision_free and report.min_clearance_moving > 1.0
