@@ -47,7 +47,7 @@ from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
 from compare.options import typed_options  # noqa: E402
 from dnfomp_nlp.commonroad import OBSTACLE_END, load_commonroad_with_info  # noqa: E402
-from dnfomp_nlp.commonroad.checker import PARTS, check_solution  # noqa: E402
+from dnfomp_nlp.commonroad.checker import PARTS, check_initial_state, check_solution  # noqa: E402
 from dnfomp_nlp.commonroad.solution import ks_states, peer_states, states_centres, write_solution  # noqa: E402
 from dnfomp_nlp.config import resolves  # noqa: E402
 from dnfomp_nlp.geometry import check_trajectory, rectangle_corners  # noqa: E402
@@ -80,6 +80,7 @@ COLUMNS = (
     "cr_failed",
     *(f"cr_{p}" for p in PARTS),
     "cr_reason",
+    "cr_start_failed",
     "solution",
 )
 METHOD_COLOURS = {
@@ -199,10 +200,21 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
         f"moving obstacles, start v {scenario.start.v} m/s, goal window {scenario.goal_region.time} s",
         flush=True,
     )
+    # CommonRoad's verdict on the recorded initial state alone: where it fails, no solution passes
+    try:
+        start = check_initial_state(path, vehicle_type, info["planning_problem_id"])
+        start_failed = " ".join(start["start_failed"])
+    except Exception as err:  # noqa: BLE001  (a side check must not stop the report)
+        start, start_failed = {"reason": f"{type(err).__name__}: {err}"}, ""
+        print(f"  initial-state check failed: {start['reason']}", flush=True)
+    if start_failed:
+        print(f"  CommonRoad rejects the recorded initial state itself: {start_failed} "
+              f"({start['reason']})", flush=True)
     rows, shown = [], {}
     for method in methods:
         for seed in seeds:
-            row = _blank(path, method, seed) | {"scenario": info["scenario_id"]}
+            row = _blank(path, method, seed) | {"scenario": info["scenario_id"],
+                                                 "cr_start_failed": start_failed}
             try:
                 data = run_one(row, path, scenario, info, method, seed, out, (options or {}).get(method))
                 if seed == seeds[0]:
@@ -281,6 +293,13 @@ def totals(rows: list[dict]) -> str:
         lines.append(
             f"- {method}: CommonRoad accepted {first}/{len(files)} scenarios with the first seed, "
             f"{all_ok}/{len(files)} with every seed; median plan time {med:.2f} s over {len(times)} runs"
+        )
+    starts = {r["file"].removesuffix(".xml"): r["cr_start_failed"] for r in rows if r["cr_start_failed"]}
+    if starts:
+        lines.append(
+            "- CommonRoad rejects the recorded initial state itself (a solution holding only it fails "
+            "these parts, so no planner can be accepted there): "
+            + ", ".join(f"{k} ({v})" for k, v in starts.items())
         )
     return "\n".join(lines)
 

@@ -223,3 +223,20 @@ def test_plan_export_and_judge_end_to_end(tmp_path):
     if HAVE_CHECKER:
         v = checker.check_solution(path, road)
         assert v["accepted"], v["reason"]
+
+
+@needs_checker
+def test_the_recorded_initial_state_alone(lane1, tmp_path):
+    # the ego at (10, 0): CommonRoad accepts its start, so the ceiling is open
+    v = checker.check_initial_state(lane1)
+    assert v["start_ok"] is True and v["start_failed"] == []
+    assert v["parts"]["initial_state"]["ok"] and not v["parts"]["goal"]["ok"]  # one state: no goal
+    # the ego at x = 1 m: its footprint reaches 1.25 m behind the first lanelet's start edge
+    # (ZAM-Ramp-1_1-T-1's case): every solution fails the road boundary at time step 0
+    road = write_road(tmp_path, goal=lane1_goal(), start=(1.0, 0.0, 0.0), static=False, moving=False,
+                      name="behind.xml")
+    v = checker.check_initial_state(road)
+    assert v["start_ok"] is False and v["start_failed"] == ["road_boundary"]
+    assert "time step 0" in v["parts"]["road_boundary"]["detail"]
+    with pytest.raises(ValueError, match="vehicle_type"):
+        checker.check_initial_state(road, vehicle_type=7)

@@ -235,6 +235,55 @@ def check_solution(solution, scenario_path) -> dict:
     }
 
 
+#: the parts a solution holding only the recorded initial state can fail that every solution fails
+#: too (each solution starts with that state): the state's footprint hits an obstacle or the road
+#: boundary at its time step
+START_PARTS = ("obstacle_collision", "road_boundary")
+
+
+def check_initial_state(scenario_path, vehicle_type: int = 2, planning_problem_id: int | None = None) -> dict:
+    """CommonRoad's verdict on the recorded initial state alone: the ceiling of any planner.
+
+    A KS solution whose trajectory is the initial state only (its position, orientation, velocity,
+    steering angle 0, at its time step) is judged by :func:`check_solution`. Its goal and
+    feasibility parts fail by construction; its ``obstacle_collision`` and ``road_boundary`` parts
+    (``START_PARTS``) are the ones every solution of this problem shares, since each starts with
+    that state. Returns ``check_solution``'s dict plus ``start_ok`` (bool, None without the
+    checker: no part of ``START_PARTS`` failed) and ``start_failed`` (those that did).
+    vehicle_type: 1, 2 or 3 (CommonRoad's vehicle types); planning_problem_id: default the first.
+    """
+    from dnfomp_nlp.commonroad.vehicle import VEHICLE_TYPES, check_vehicle_type
+
+    vehicle_type = check_vehicle_type(vehicle_type)
+    ok, why = checker_available()
+    if not ok:
+        return {**check_solution(None, scenario_path), "start_ok": None, "start_failed": []}
+    from commonroad.common.solution import (
+        CostFunction,
+        PlanningProblemSolution,
+        Solution,
+        VehicleModel,
+        VehicleType,
+    )
+    from commonroad.scenario.state import KSState
+    from commonroad.scenario.trajectory import Trajectory as CrTrajectory
+
+    from dnfomp_nlp.commonroad.loader import _select_problem, read_commonroad
+
+    scenario, problems = read_commonroad(scenario_path)
+    problem, _ = _select_problem(problems, planning_problem_id, scenario_path)
+    s0 = problem.initial_state
+    k0 = int(s0.time_step)
+    state = KSState(time_step=k0, position=np.asarray(s0.position, dtype=float), steering_angle=0.0,
+                    velocity=float(s0.velocity), orientation=float(s0.orientation))
+    pps = PlanningProblemSolution(problem.planning_problem_id, VehicleModel.KS,
+                                  VehicleType[VEHICLE_TYPES[vehicle_type]], CostFunction.JB1,
+                                  CrTrajectory(k0, [state]))
+    verdict = check_solution(Solution(scenario.scenario_id, [pps]), scenario_path)
+    failed = [p for p in START_PARTS if not verdict["parts"][p]["ok"]]
+    return {**verdict, "start_ok": not failed, "start_failed": failed}
+
+
 def verdict_summary(verdict: dict) -> str:
     """One line: 'accepted', 'no checker (...)' or 'rejected: <part>, <part>'."""
     if not verdict.get("available"):
@@ -244,4 +293,5 @@ def verdict_summary(verdict: dict) -> str:
     return "rejected: " + ", ".join(verdict["failed"])
 
 
-__all__ = ["PARTS", "check_solution", "checker_available", "verdict_summary"]
+__all__ = ["PARTS", "START_PARTS", "check_initial_state", "check_solution", "checker_available",
+           "verdict_summary"]
