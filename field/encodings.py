@@ -144,6 +144,15 @@ class _OpsEncoding(Encoding):
         return _FrozenOps(self.features, params, self.n_in, self.n_features, _n_var(n_var, self.n_in))
 
 
+#: batches of at most this many samples get their derivatives from CasADi's SX virtual machine (about
+#: 17 us a sample) instead of the numpy jets (about 1.8 ms for any batch up to a hundred samples, most
+#: of it per numpy operation, then about 4 us a sample): the pair encoding, 10 / 30 / 100 samples
+#: took 0.19 / 0.53 / 1.7 ms against 1.8 / 1.9 / 2.3 ms
+SX_BATCH_MAX = 96
+#: the SX batches are padded to a multiple of this (one mapped CasADi function per padded size)
+SX_BUCKET = 16
+
+
 @dataclass(frozen=True)
 class _FrozenOps(FrozenEncoding):
     formula: Any
@@ -155,9 +164,43 @@ class _FrozenOps(FrozenEncoding):
     def encode(self, x, with_jac):
         if not with_jac:
             return self.formula(NumpyOps(), x, self.params), None, None
+        if x.shape[0] <= SX_BATCH_MAX:
+            return self._sx_encode(x)
         jet = self.formula(JetOps(), jet_inputs(x, self.n_var), self.params)
         g, h = jet.full(self.n_var)
         return jet.v, np.ascontiguousarray(np.swapaxes(g, 1, 2)), h
+
+    def __getstate__(self):
+        # the CasADi functions of _sx_encode are rebuilt on demand, not pickled
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_sx")}
+
+    def _sx_functions(self) -> dict:
+        """Per batch size, the formula's features, Jacobian and Hessian as one mapped SX Function."""
+        if "_sx_cache" not in self.__dict__:
+            xs = ca.SX.sym("x", self.n_in)
+            z = self.formula(CasadiOps(), xs, self.params)
+            v = xs[: self.n_var]
+            jac = ca.jacobian(z, v)
+            hess = ca.jacobian(ca.vec(jac), v)
+            one = ca.Function("encoding_derivatives", [xs], [z, ca.densify(jac), ca.densify(hess)])
+            self.__dict__["_sx_cache"] = {"one": one}
+        return self.__dict__["_sx_cache"]
+
+    def _sx_encode(self, x: np.ndarray):
+        """:meth:`encode` with derivatives from CasADi's SX virtual machine: for a few dozen samples several
+        times faster than the jets, whose cost is mostly per numpy operation (see SX_BATCH_MAX)."""
+        n, d, nz = x.shape[0], self.n_var, self.n_features
+        size = -(-n // SX_BUCKET) * SX_BUCKET  # padded to a multiple of SX_BUCKET: few mapped functions
+        cache = self._sx_functions()
+        if size not in cache:
+            cache[size] = cache["one"].map(size, "serial")
+        xp = np.empty((size, x.shape[1]))
+        xp[:n], xp[n:] = x, x[:1]
+        z, jac, hess = (o.full() for o in cache[size](ca.DM(xp.T)))
+        # jac: the samples' (nz x d) blocks side by side; hess: their (nz d x d) blocks, row f + nz a
+        tz = np.ascontiguousarray(jac.reshape(nz, size, d)[:, :n].transpose(1, 2, 0))
+        h = np.ascontiguousarray(hess.reshape(d, nz, size, d)[:, :, :n].transpose(2, 1, 0, 3))
+        return np.ascontiguousarray(z[:, :n].T), tz, h
 
     def curvature(self, dz, pieces):
         return np.einsum("kn,knab->kab", dz, pieces)

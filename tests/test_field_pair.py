@@ -165,6 +165,25 @@ def test_shipped_field_parity_and_hessian_blocks():
     assert all(r // 7 == c // 7 for r, c in zip(rows, cols, strict=True))
 
 
+@pytest.mark.parametrize("n", [1, 17, 96, 97, 300])
+def test_encoding_derivatives_from_casadi_sx_equal_the_jets(n):
+    """Small batches take the encoding's derivatives from a mapped CasADi SX function, large ones from
+    the numpy jets (encodings.SX_BATCH_MAX): the same features, tangents and Hessians either way."""
+    from field.encodings import SX_BATCH_MAX
+    from field.jet import JetOps, jet_inputs
+    from field.kernels import freeze
+
+    enc = freeze(load_pair_field(), None, 3).encoding
+    x = _samples(n)
+    z, tz, h = enc.encode(x, True)
+    jet = enc.formula(JetOps(), jet_inputs(x, 3), enc.params)
+    g, hj = jet.full(3)
+    assert (n <= SX_BATCH_MAX) == ("_sx_cache" in enc.__dict__)
+    np.testing.assert_allclose(z, jet.v, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tz, np.swapaxes(g, 1, 2), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(h, hj, rtol=0, atol=1e-10 * max(1.0, float(np.abs(hj).max())))
+
+
 def test_smooth_relu_export_matches_torch_with_the_same_substitution():
     model = PairField(activation="relu", hidden=(16, 16), seed=1)
     report = field.check_field_parity(model, n=100, k=50, smooth_relu=5.0)
