@@ -14,7 +14,13 @@ For each built-in scenario and seed, in one process (one torch thread):
   verdict.
 
     python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario]
-                                   [--out results/replan_bench.json]
+                                   [--replanners ipopt,sqp_osqp] [--out results/replan_bench.json]
+
+``--replanners``: the NLP methods that plan and replan (default ipopt; sqp_osqp is the SQP with OSQP
+on the same NLP, warm from its own previous solution); the Adam comparison runs with the first.
+With the factored field nothing is trained per plan, so the seeds repeat the same plans and replans
+(the medians are then over 5 timings of the same work); with ``--field-model scenario`` the seed
+draws the per-plan field's training.
 """
 
 from __future__ import annotations
@@ -46,14 +52,15 @@ def _cost(scenario, traj) -> float:
     return trajectory_cost(traj.poses, problem_from_scenario(scenario, traj.n))
 
 
-def run(name: str, seed: int, field_model: str) -> dict:
+def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam: bool = True) -> dict:
     scenario = SCENARIOS[name]()
-    planner = Planner(scenario, "ipopt", seed=seed, field_model=field_model)
+    planner = Planner(scenario, method, seed=seed, field_model=field_model)
     cold = planner.plan()
     state = planner._state
     row = {
         "scenario": name,
         "seed": seed,
+        "method": method,
         "field_model": field_model,
         "cold_status": cold.status,
         "cold_total_s": cold.timings["total"] - cold.timings.get("map_field_one_off", 0.0),
@@ -61,12 +68,13 @@ def run(name: str, seed: int, field_model: str) -> dict:
         "cold_timings": cold.timings,
         "cold_cost": _cost(scenario, cold.trajectory),
     }
-    adam = plan(scenario, "adam", seed=seed, initial=cold.initial)
-    row.update(
-        adam_status=adam.status,
-        adam_total_s=adam.timings["total"],
-        adam_cost=_cost(scenario, adam.trajectory),
-    )
+    if with_adam:
+        adam = plan(scenario, "adam", seed=seed, initial=cold.initial)
+        row.update(
+            adam_status=adam.status,
+            adam_total_s=adam.timings["total"],
+            adam_cost=_cost(scenario, adam.trajectory),
+        )
     replans = []
     for kind, kwargs in [
         *(("shift", {"moving_obstacles": shifted(scenario.moving_obstacles, d)}) for d in SHIFTS),
@@ -95,29 +103,32 @@ def run(name: str, seed: int, field_model: str) -> dict:
 
 def _summary(rows: list[dict]) -> str:
     lines = [
-        "| scenario | cold solved | cold total s (median) | one-off map field s | adam solved | adam s | "
-        "adam / cold time | cold / adam cost | replans verified | replan ms median | replan ms p95 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| scenario | replanner | cold solved | cold total s (median) | one-off map field s | adam solved "
+        "| adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
+        "| replan ms p95 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in dict.fromkeys(r["scenario"] for r in rows):
-        mine = [r for r in rows if r["scenario"] == name]
+    for name, method in dict.fromkeys((r["scenario"], r.get("method", "ipopt")) for r in rows):
+        mine = [r for r in rows if r["scenario"] == name and r.get("method", "ipopt") == method]
         reps = [p for r in mine for p in r["replans"]]
         ms = sorted(1e3 * p["total_s"] for p in reps)
         p95 = ms[min(len(ms) - 1, round(0.95 * (len(ms) - 1)))]
         cold = [r["cold_total_s"] for r in mine]
-        ratios = [r["adam_total_s"] / r["cold_total_s"] for r in mine]
-        costs = [r["cold_cost"] / r["adam_cost"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)
-        adam_ok = sum(r["adam_status"] == "solved" for r in mine)
         one_off = max(r["map_field_one_off_s"] for r in mine)
-        adam_s = statistics.median(r["adam_total_s"] for r in mine)
         rep_ok = sum(p["status"] == "solved" for p in reps)
+        adam = "| - | - | - | - "
+        if all("adam_total_s" in r for r in mine):
+            ratios = [r["adam_total_s"] / r["cold_total_s"] for r in mine]
+            costs = [r["cold_cost"] / r["adam_cost"] for r in mine]
+            adam_ok = sum(r["adam_status"] == "solved" for r in mine)
+            adam_s = statistics.median(r["adam_total_s"] for r in mine)
+            adam = (f"| {adam_ok}/{n} | {adam_s:.2f} | {statistics.median(ratios):.1f}x | "
+                    f"{statistics.median(costs):.3f} ")
         lines.append(
-            f"| {name} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} | {adam_ok}/{n} | "
-            f"{adam_s:.2f} | "
-            f"{statistics.median(ratios):.1f}x | {statistics.median(costs):.3f} | {rep_ok}/{len(reps)} | "
-            f"{statistics.median(ms):.0f} | {p95:.0f} |"
+            f"| {name} | {method} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} {adam}| "
+            f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95:.0f} |"
         )
     return "\n".join(lines)
 
@@ -127,23 +138,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--scenarios", default=",".join(SCENARIOS))
     p.add_argument("--field-model", default="factored", choices=("factored", "scenario"))
+    p.add_argument("--replanners", default="ipopt", help="NLP methods, comma-separated (ipopt, sqp_osqp)")
     p.add_argument("--out", type=Path, default=Path("results/replan_bench.json"))
     args = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
+    methods = args.replanners.split(",")
+    bad = [m for m in methods if m not in ("ipopt", "sqp_osqp")]
+    if bad:
+        p.error(f"--replanners: unknown {bad}; choose from ipopt, sqp_osqp")
     rows = []
     for name in args.scenarios.split(","):
         for seed in range(args.seeds):
-            rows.append(run(name, seed, args.field_model))
-            r = rows[-1]
-            print(
-                json.dumps(
-                    {k: r[k] for k in ("scenario", "seed", "cold_status", "cold_total_s", "adam_total_s")}
-                    | {"replans": [(q["kind"], q["status"], round(1e3 * q["total_s"])) for q in r["replans"]]}
-                ),
-                flush=True,
-            )
+            for method in methods:
+                rows.append(run(name, seed, args.field_model, method, with_adam=method == methods[0]))
+                r = rows[-1]
+                keys = ("scenario", "seed", "method", "cold_status", "cold_total_s", "adam_total_s")
+                reps = [(q["kind"], q["status"], round(1e3 * q["total_s"])) for q in r["replans"]]
+                print(json.dumps({k: r.get(k) for k in keys} | {"replans": reps}), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(rows, indent=1, default=float))
     print(_summary(rows))
