@@ -544,6 +544,10 @@ class _NoPath(Exception):
     pass
 
 
+class LeadInBlockedError(ValueError):
+    """The straight lead-in of :func:`initial_trajectory` collides with the static map."""
+
+
 def _segments_clear(clear: _Clearance, pose, segments, need: float, chord: float, ds: float = 0.4) -> bool:
     """Do the disc samples every ``ds`` m along ``segments`` keep ``need`` m plus the chord sag clear?"""
     total = sum(seg[2] for seg in segments)
@@ -859,7 +863,7 @@ def _sub_segments(segs, s0: float, s1: float) -> list:
 
 # ----------------------------------------------------------------------------- public entry point
 def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, strict: bool = False,
-                       config: InitialPathConfig | None = None) -> Trajectory:
+                       config: InitialPathConfig | None = None, lead_in: float = 0.0) -> Trajectory:
     """A statically collision-free start trajectory that respects the start and goal headings.
 
     Leaves the start pose along its heading and arrives at the goal pose along the goal heading;
@@ -878,6 +882,12 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     chords between the poses to stay clear where the path turns near the map (the searches with
     the real spacing failed too), that path is returned anyway (its poses are clear; the
     verification flags the chords), or with ``strict=True`` a ValueError says so.
+
+    lead_in (m, >= 0): the path first drives this far straight along the start heading, and the
+    search starts where that ends (the shortcuts keep the straight stretch). The shortest path
+    turns as early as the map allows; one that turns later is another way past moving cars (wait
+    or creep in the own lane until a car on the crossing lane has passed, then turn behind it):
+    see :func:`lead_in_paths`. Raises ValueError when the straight stretch collides with the map.
     """
     if isinstance(n_poses, bool) or not isinstance(n_poses, (int, np.integer)) or n_poses < 2:
         raise ValueError(f"n_poses must be an integer >= 2, got {n_poses!r}")
@@ -887,9 +897,20 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     cfg = InitialPathConfig() if config is None else config
     if not isinstance(cfg, InitialPathConfig):
         raise ValueError(f"config must be an InitialPathConfig, got {type(cfg).__name__}")
+    lead = _number("lead_in", lead_in)
+    if lead < 0.0:
+        raise ValueError(f"lead_in must be >= 0, got {lead_in!r}")
     from dnfomp_nlp.geometry import collision_mask, collision_reasons
 
     st, gl = scenario.start, scenario.goal
+    if lead > 0.0:
+        straight = np.linspace(0.0, lead, max(2, int(math.ceil(lead / 0.25)) + 1))
+        probe = np.stack([st.x + straight * math.cos(st.theta), st.y + straight * math.sin(st.theta),
+                          np.full(straight.size, st.theta), np.zeros(straight.size)], axis=1)
+        hit = collision_mask(scenario, probe, include_moving=False)
+        if hit.any():
+            raise LeadInBlockedError(f"no initial path with a lead-in of {lead:.2f} m: the straight stretch "
+                             f"collides with the static map {straight[int(np.argmax(hit))]:.2f} m ahead")
     for what, p in (("start", st), ("goal", gl)):
         reasons = collision_reasons(scenario, np.array([[p.x, p.y, p.theta, 0.0]]), include_moving=False)
         if reasons:
@@ -903,6 +924,10 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
     shift = float(getattr(scenario.ego, "rear_axle", 0.0) or 0.0)
     ends = tuple((p.x - shift * math.cos(p.theta), p.y - shift * math.sin(p.theta), p.theta)
                  for p in (st, gl))
+    origin = ends[0]  # the path's first pose; the search starts after the lead-in
+    lead_segs = [(1.0, 0.0, lead)] if lead > 0.0 else []
+    if lead_segs:
+        ends = (_segment_end(*origin, *lead_segs[0]), ends[1])
     clear = _Clearance(scenario, cfg.disc_overhang, shift)
     grid = _grid_distances(clear, ends[0][:2], ends[1][:2])
     kappa = cfg.curvature_factor * scenario.ego.max_curvature
@@ -943,12 +968,12 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
             attempt += 1
             continue
         # the real pose spacing is known now; the shortcut keeps the chords' sag clear with it
-        chord = max(chord, sum(seg[2] for seg in segs) / (n - 1))
+        chord = max(chord, (lead + sum(seg[2] for seg in segs)) / (n - 1))
         candidates = [segs]
         if cfg.shortcut:
             candidates.insert(0, _shortcut(clear, start, segs, 1.0 / kappa, margin, chord, cfg.clearance))
         for cand in candidates:
-            traj = _to_trajectory(scenario, start, cand, n, shift)
+            traj = _to_trajectory(scenario, origin, _merge(lead_segs + cand), n, shift)
             # the verdict of check_trajectory(include_moving=False): the same dense poses, without
             # the clearance distances it also reports
             dense = traj.densified(max_ds=0.25, max_dt=0.05).poses
@@ -966,6 +991,61 @@ def initial_trajectory(scenario, n_poses: int = 100, *, reverse: bool = False, s
         f"no initial path with {n_poses} poses in scenario {scenario.name!r}: the path found is clear, but "
         f"the straight chords between its poses collide{where}; use more poses"
     )
+
+
+#: the straight lead-ins (m) :func:`lead_in_paths` tries, shortest first, doubling from under half a
+#: car length to about two car lengths (a car that waits to turn across a lane waits a car length or
+#: so short of the turn: USA_Peach-4_8_T-1, the case this was built on, needs 3 m, so 4 m here);
+#: three, because each is a Hybrid A* search and a speed profile (0.1-0.3 s on a city map)
+LEAD_INS = (2.0, 4.0, 8.0)
+#: a base path that stays this close (m) to the start heading's line already has that lead-in
+_STRAIGHT_TOL = 0.05
+
+
+def straight_length(path: Trajectory, tol: float = _STRAIGHT_TOL) -> float:
+    """How far (m of arc length) ``path`` drives along its start heading's line, within ``tol`` m."""
+    dx, dy = path.x - path.x[0], path.y - path.y[0]
+    off = np.abs(-math.sin(path.theta[0]) * dx + math.cos(path.theta[0]) * dy)
+    bad = np.flatnonzero((off > tol) | (np.abs(wrap_angle(path.theta - path.theta[0])) > 1e-3))
+    s = path.arclength
+    return float(s[-1] if bad.size == 0 else s[max(int(bad[0]) - 1, 0)])
+
+
+def lead_in_paths(scenario, n_poses: int = 100, lengths=LEAD_INS, base: Trajectory | None = None,
+                  config: InitialPathConfig | None = None):
+    """Initial paths that turn later: ``(lead_in, Trajectory)`` for each lead-in in ``lengths`` (m,
+    ascending), :func:`initial_trajectory` with that ``lead_in``, generated lazily.
+
+    base: the path without a lead-in (:func:`initial_trajectory`'s). A lead-in it already drives
+    straight is skipped (the path would be the same), and so is a lead-in path longer than it by
+    more than its lead-in (a detour, e.g. a loop back to a goal the straight drove past, not a
+    turn taken later). A lead-in whose straight stretch collides with the map ends the sequence (a
+    longer one would collide too); one from whose end no path is found is skipped. Static map
+    only, like :func:`initial_trajectory`; the caller times the paths against the moving cars.
+    """
+    if base is not None and not isinstance(base, Trajectory):
+        raise TypeError(f"base must be a Trajectory or None, got {type(base).__name__}")
+    leads = [_positive_number("lengths", v) for v in lengths]
+    if any(b <= a for a, b in zip(leads, leads[1:], strict=False)):
+        raise ValueError(f"lengths must increase, got {tuple(lengths)!r}")
+    done = 0.0 if base is None else straight_length(base)
+    limit = math.inf if base is None else float(base.arclength[-1])
+
+    def paths():
+        for lead in leads:
+            if lead <= done:
+                continue
+            try:
+                path = initial_trajectory(scenario, n_poses, config=config, lead_in=lead)
+            except LeadInBlockedError:
+                return
+            except ValueError:
+                continue
+            if path.arclength[-1] > limit + lead:
+                continue
+            yield lead, path
+
+    return paths()
 
 
 def _headings_agree(grid: _GridDistances, ends, probe: float) -> bool:

@@ -20,11 +20,11 @@ import numpy as np
 from dnfomp_nlp import planners_adam, planners_nlp, planners_sqp  # noqa: F401  (register the methods)
 from dnfomp_nlp.config import config_to_dict, override
 from dnfomp_nlp.geometry import CollisionReport, check_scenario, check_trajectory
-from dnfomp_nlp.initial_path import initial_trajectory, time_profile
+from dnfomp_nlp.initial_path import initial_trajectory, lead_in_paths, time_profile
 from dnfomp_nlp.metrics import path_metrics
 from dnfomp_nlp.registry import METHODS
 from dnfomp_nlp.scenario import Scenario, load_scenario, problem_from_scenario
-from dnfomp_nlp.speed_profile import avoiding_profile
+from dnfomp_nlp.speed_profile import avoiding_profile, first_avoiding
 from dnfomp_nlp.trajectory import Trajectory
 from formulations import interrupt
 from formulations.problem import residuals
@@ -180,18 +180,28 @@ def initial_path(scenario: Scenario, n_poses: int, avoid_moving: bool = True) ->
 
     avoid_moving: with moving obstacles, time the path with ``speed_profile.avoiding_profile`` (wait
     behind, follow or let pass the cars along this path) when that makes it collision-free, else
-    keep the desired-speed timing: where no timing avoids them the path itself must change (a car
-    from behind, a stalled car), and a profile that only shortens the time in collision (braking
-    hard in front of a faster car) is a worse start for the NLP than the neutral one. The poses are
-    the same either way; only their times differ."""
+    try the same search after a straight lead-in (``initial_path.lead_in_paths``: the path turns
+    later, so the car can wait in its own lane while a car on the lane it turns across passes; the
+    first lead-in that ``speed_profile.first_avoiding`` times collision-free and inside the goal
+    time window), else keep the shortest path with the desired-speed timing: where no timing
+    avoids them the path itself must change (a car from behind, a stalled car), and a profile that
+    only shortens the time in collision (braking hard in front of a faster car) is a worse start
+    for the NLP than the neutral one."""
     try:
-        path = initial_trajectory(scenario, n_poses=n_poses)
+        full = initial_trajectory(scenario, n_poses=n_poses)
     except ValueError as err:
         raise NoPathError(str(err)) from None
-    path = into_goal_box(path, scenario)
+    path = into_goal_box(full, scenario)
     if avoid_moving and scenario.moving_obstacles:
         timed, info = avoiding_profile(scenario, path, accel=INITIAL_ACCEL)
         if info["collision_free"]:
+            return timed
+        # no timing along the shortest path: the same search after a straight lead-in (the car waits
+        # or creeps in its lane, then turns behind the car it let pass), shortest lead-in first
+        leads = lead_in_paths(scenario, n_poses, base=full)
+        timed, _ = first_avoiding(scenario, ((d, into_goal_box(p, scenario)) for d, p in leads),
+                                  accel=INITIAL_ACCEL)
+        if timed is not None:
             return timed
     return retimed(path, scenario)
 

@@ -711,3 +711,42 @@ def _message(info: dict, scenario: Scenario) -> str:
         window = list(scenario.goal_region.time)
         msg += f"; arrival {info['arrival_s']:.2f} s outside the goal window {window}"
     return msg
+
+
+def first_avoiding(scenario: Scenario, paths, config: SpeedProfileConfig | None = None,
+                   **options) -> tuple[Trajectory | None, dict]:
+    """The first of several candidate paths that a speed profile gets past the moving cars in time.
+
+    scenario: as for :func:`avoiding_profile`. paths: an iterable (it may be a lazy generator: it
+    is consumed only as far as needed) of ``(label, Trajectory)`` pairs, in order of preference,
+    e.g. ``initial_path.lead_in_paths``. config, options: as for :func:`avoiding_profile`.
+
+    Each path is timed by :func:`avoiding_profile`; the answer is the first timed path that is
+    collision-free by the exact check and arrives inside the goal time window (or the goal has
+    none), else None. A collision-free path that arrives outside the window is not taken: the NLP
+    pins the arrival to the window, and from such a start IPOPT did worse than from the colliding
+    shortest path (ZAM_Tjunction-1_42_T-1: a lead-in path 6 s late failed in all 5 rounds,
+    the shortest path solved in round 1; on USA_Peach-4_8_T-1 starts 0.2-0.6 s late took 150-180
+    iterations, on time 30-40).
+
+    Returns (trajectory or None, info): info ``chosen`` (the label, or None), ``tried`` (per
+    candidate timed: ``label``, ``collision_free``, ``in_window``, ``arrival_s``, ``message``),
+    ``seconds`` (wall time, s, the generation of the paths included).
+    """
+    t_start = time.perf_counter()
+    cfg = _config(config, options)
+    tried: list[dict] = []
+    chosen = None
+    for item in paths:
+        if not (isinstance(item, tuple) and len(item) == 2):
+            raise TypeError(f"paths must yield (label, Trajectory) pairs, got {type(item).__name__}")
+        label, path = item
+        timed, info = avoiding_profile(scenario, path, cfg)
+        tried.append({"label": label, **{k: info[k] for k in ("collision_free", "in_window", "arrival_s",
+                                                                "message")}})
+        if info["collision_free"] and info["in_window"] is not False:
+            chosen = (label, timed)
+            break
+    info = {"chosen": None if chosen is None else chosen[0], "tried": tried,
+            "seconds": time.perf_counter() - t_start}
+    return (None if chosen is None else chosen[1]), info
