@@ -37,6 +37,7 @@ from dnfomp_nlp.planning import PlanResult, _check_args, make_config, plan, veri
 from dnfomp_nlp.registry import MethodOutput
 from dnfomp_nlp.scenario import MovingObstacle, Scenario, problem_from_scenario
 from dnfomp_nlp.trajectory import Trajectory
+from formulations.problem import goal_on_branch
 
 #: rounds of a replan (each a warm solve; a colliding one adapts the collision model and solves again)
 REPLAN_ROUNDS = 3
@@ -144,9 +145,16 @@ class Planner:
             pose, speed = _pose_and_speed(own, tau)
         else:
             pose, speed = _check_start(start)
+            # a heading given on another branch (a simulator's wrapped angle): the same pose, moved by
+            # whole turns onto the plan's branch, so that the warm start's headings stay continuous
+            planned = _pose_and_speed(own, tau)[0][2]
+            pose = (pose[0], pose[1], planned + math.remainder(pose[2] - planned, 2 * math.pi))
         state = self._state
-        problem = problem_from_scenario(scenario, self.n_poses, start=pose, start_speed=speed, t0=t_new)
         guess = _remainder(own, tau, pose, self.n_poses)
+        problem = goal_on_branch(
+            problem_from_scenario(scenario, self.n_poses, start=pose, start_speed=speed, t0=t_new),
+            float(guess.theta[-1]),
+        )
         timings = Timings()
         loop = state.config.loop
         guarded = with_margin(scenario, loop.safety_margin)

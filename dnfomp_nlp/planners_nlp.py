@@ -35,7 +35,7 @@ from dnfomp_nlp.trajectory import Trajectory
 from field.training import TrainConfig
 from formulations import ipopt
 from formulations.nlp import Nlp, NlpConfig, pack
-from formulations.problem import Problem, Weights, trajectory_cost
+from formulations.problem import Problem, Weights, goal_on_branch, trajectory_cost
 from formulations.result import SolveResult
 
 SolveFn = Callable[[Nlp, np.ndarray, "dict | None"], SolveResult]
@@ -357,7 +357,7 @@ def run_nlp_outer_loop(
     loop = config.loop
     t_start = time.perf_counter()
     timings = Timings()
-    problem = problem_from_scenario(scenario, initial.n)
+    problem = goal_on_branch(problem_from_scenario(scenario, initial.n), float(initial.theta[-1]))
     guarded = with_margin(scenario, loop.safety_margin)
     model = COLLISION_MODELS[config.field_model](scenario, guarded, initial.poses, config, seed)
     timings.field_training += model.seconds

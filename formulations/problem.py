@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,6 +127,22 @@ class Residuals:
         d = dataclasses.asdict(self)
         d.update(d.pop("extra"))
         return d
+
+
+def goal_on_branch(problem: Problem, final_theta: float) -> Problem:
+    """``problem`` with its goal heading moved by whole turns to the branch nearest ``final_theta``
+    (rad; the final heading of the trajectory the solver starts from).
+
+    The NLP's headings are continuous from the start and its goal row bounds theta_N - goal_theta
+    unwrapped, so a goal heading given on another branch (a car driving west, heading near pi, to a
+    goal lane given as -pi) asks for a whole extra turn: IPOPT then drives a loop at the goal
+    (USA_Peach-4_8_T-1 collided in every round so). The start path knows how far the car turns.
+    """
+    gx, gy, gt = problem.goal
+    branch = float(final_theta) + math.remainder(gt - float(final_theta), 2 * math.pi)
+    if branch == gt:
+        return problem
+    return dataclasses.replace(problem, goal=(gx, gy, branch))
 
 
 def residuals(poses: np.ndarray, problem: Problem, angle_in_norm: bool = True) -> Residuals:

@@ -123,3 +123,37 @@ def test_the_initial_path_is_timed_for_the_start_speed_and_the_goal_window():
     assert timed.speeds[0] < 3.0  # it starts from rest (2 m/s^2)
     assert early + 10.0 <= timed.t[-1] <= early + 14.0  # slowed down to arrive inside the window
     np.testing.assert_array_equal(timed.poses[:, :3], free.poses[:, :3])  # the same path, other times
+
+
+def test_a_goal_heading_on_another_branch_is_met_without_a_loop():
+    """A car driving west (heading pi - 0.02) to a goal whose heading is given as -pi + 0.05, the same
+    direction on the other branch: the NLP's goal row (theta_N - goal_theta, unwrapped) is set on the
+    branch the start path ends on (formulations.problem.goal_on_branch), so IPOPT drives straight
+    instead of turning a whole circle; and a replan whose start heading is given wrapped to (-pi, pi]
+    stays on the plan's branch."""
+    import math
+
+    from dnfomp_nlp.planner import Planner
+    from dnfomp_nlp.scenario import EgoSpec, Scenario, StartGoalPose
+    from formulations.problem import Problem, goal_on_branch
+
+    problem = Problem((0.0, 0.0, 3.1), (0.0, 0.0, -3.1), 10.0, 0.2, (0.0, 0.0, 1.0, 1.0))
+    assert goal_on_branch(problem, 3.12).goal[2] == pytest.approx(2 * math.pi - 3.1)
+    assert goal_on_branch(problem, -3.0).goal[2] == -3.1  # already on the branch: unchanged
+    small = {"factored.map.steps": 150, "factored.map.batch": 512, "factored.map.n_boundary_set": 10_000,
+             "factored.map.n_uniform_set": 5_000, "factored.map.pool_size": 5_000,
+             "factored.map.n_heldout": 1_000, "factored.map.n_heldout_boundary": 1_000}
+    sc = Scenario("west", (0.0, -15.0, 100.0, 15.0), [], None, EgoSpec(desired_speed=10.0),
+                  StartGoalPose(90.0, 0.0, math.pi - 0.02), StartGoalPose(30.0, 1.0, -math.pi + 0.05), ())
+    planner = Planner(sc, "ipopt", seed=0, n_poses=40, **small)
+    first = planner.plan()
+    assert first.status == "solved", first.message
+    # without the branch: two rounds of 200 iterations (IPOPT chasing a whole turn), then a third
+    assert first.rounds == 1 and first.iterations < 60, (first.rounds, first.iterations)
+    west = np.abs(np.remainder(first.trajectory.theta, 2 * math.pi) - math.pi)
+    assert np.max(west) < 0.3 and first.metrics["aol"] * first.metrics["length"] < 0.5  # no loop
+    assert first.metrics["length"] < 62.0  # about the 60 m straight line
+    x, y, th = (float(v) for v in first.trajectory.at(np.array([1.0]))[0][:3])
+    again = planner.replan(start=(x, y, math.remainder(th, 2 * math.pi)), t0=1.0)
+    assert again.status == "solved", again.message
+    assert again.metrics["aol"] * again.metrics["length"] < 0.5  # less than 0.5 rad of turning in all
