@@ -22,6 +22,7 @@ from commonroad.scenario.lanelet import Lanelet, LaneletType  # noqa: E402
 from commonroad.scenario.scenario import Scenario as CrScenario  # noqa: E402
 from commonroad.scenario.scenario import ScenarioID, Tag  # noqa: E402
 from commonroad_files import DT, LANE, goal_state, rect, state  # noqa: E402
+from small_fields import SMALL_MAP_FIELD  # noqa: E402
 
 from dnfomp_nlp.commonroad import load_commonroad  # noqa: E402
 from dnfomp_nlp.commonroad.loader import goal_branch  # noqa: E402
@@ -29,16 +30,6 @@ from dnfomp_nlp.planning import initial_path, plan  # noqa: E402
 from dnfomp_nlp.scenario import problem_from_scenario  # noqa: E402
 
 START_THETA = math.pi - 0.02  # rad: heading west, a little to the left of it
-#: a map field small enough to train in a few seconds (the default trains ~1 min per map)
-SMALL_MAP_FIELD = {
-    "factored.map.steps": 150,
-    "factored.map.batch": 512,
-    "factored.map.n_boundary_set": 10_000,
-    "factored.map.n_uniform_set": 5_000,
-    "factored.map.pool_size": 5_000,
-    "factored.map.n_heldout": 1_000,
-    "factored.map.n_heldout_boundary": 1_000,
-}
 
 
 @pytest.fixture

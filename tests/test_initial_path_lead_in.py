@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from small_fields import SMALL_MAP_FIELD
 
 from dnfomp_nlp.geometry import check_trajectory
 from dnfomp_nlp.initial_path import (
@@ -32,16 +33,6 @@ torch.set_num_threads(1)
 #: a CommonRoad-like car: tight turns, rear axle 1.4 m behind the footprint centre
 EGO = EgoSpec(length=4.5, width=1.6, wheelbase=2.6, max_curvature=0.7, desired_speed=11.0, rear_axle=1.4)
 ARRIVAL = 5.5  # s, the goal time window (pinned)
-#: a map field small enough to train in a few seconds (the default trains ~1 min per map)
-SMALL_MAP_FIELD = {
-    "factored.map.steps": 150,
-    "factored.map.batch": 512,
-    "factored.map.n_boundary_set": 10_000,
-    "factored.map.n_uniform_set": 5_000,
-    "factored.map.pool_size": 5_000,
-    "factored.map.n_heldout": 1_000,
-    "factored.map.n_heldout_boundary": 1_000,
-}
 
 
 def car(t: np.ndarray, x, y, theta: float) -> MovingObstacle:

@@ -133,6 +133,8 @@ def test_a_goal_heading_on_another_branch_is_met_without_a_loop():
     stays on the plan's branch."""
     import math
 
+    from small_fields import SMALL_MAP_FIELD
+
     from dnfomp_nlp.planner import Planner
     from dnfomp_nlp.scenario import EgoSpec, Scenario, StartGoalPose
     from formulations.problem import Problem, goal_on_branch
@@ -140,12 +142,9 @@ def test_a_goal_heading_on_another_branch_is_met_without_a_loop():
     problem = Problem((0.0, 0.0, 3.1), (0.0, 0.0, -3.1), 10.0, 0.2, (0.0, 0.0, 1.0, 1.0))
     assert goal_on_branch(problem, 3.12).goal[2] == pytest.approx(2 * math.pi - 3.1)
     assert goal_on_branch(problem, -3.0).goal[2] == -3.1  # already on the branch: unchanged
-    small = {"factored.map.steps": 150, "factored.map.batch": 512, "factored.map.n_boundary_set": 10_000,
-             "factored.map.n_uniform_set": 5_000, "factored.map.pool_size": 5_000,
-             "factored.map.n_heldout": 1_000, "factored.map.n_heldout_boundary": 1_000}
     sc = Scenario("west", (0.0, -15.0, 100.0, 15.0), [], None, EgoSpec(desired_speed=10.0),
                   StartGoalPose(90.0, 0.0, math.pi - 0.02), StartGoalPose(30.0, 1.0, -math.pi + 0.05), ())
-    planner = Planner(sc, "ipopt", seed=0, n_poses=40, **small)
+    planner = Planner(sc, "ipopt", seed=0, n_poses=40, **SMALL_MAP_FIELD)
     first = planner.plan()
     assert first.status == "solved", first.message
     # without the branch: two rounds of 200 iterations (IPOPT chasing a whole turn), then a third
