@@ -132,8 +132,12 @@ def _interrupt_in(phase: str, args: list[str], timeout: float = 120.0, delay: fl
     until the phase ended by an exception (inf if it returned), seconds until the process ended, pid).
     session: start it in its own session (process group = its pid), the SIGINT to it alone."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    # the child starts with SIGINT's default action, as from a terminal: a test run started in the
+    # background of a non-interactive shell has SIGINT ignored, which children inherit (Python then
+    # installs no KeyboardInterrupt handler and every interrupt test here fails)
     proc = subprocess.Popen([sys.executable, "-c", _CHILD, phase, *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=session)
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=session,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     lines = []
     try:
         for line in proc.stderr:
