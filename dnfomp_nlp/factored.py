@@ -384,17 +384,15 @@ def field_function(
             b = config.gate_sharpness
             window = 1 / (1 + ca.exp(-b * (pts[3, :] - t0))) / (1 + ca.exp(-b * (t1 - pts[3, :])))
             gates.append(config.gate_depth * (1 - window))
-        from field.factored_export import far_blend_casadi
+        from field.factored_export import blend_start, far_blend_casadi
 
         inputs = ca.horzcat(*rel)
         net = pair_fn(inputs)
         if config.pair_cutoff is not None:
-            ego_half = 0.5 * math.hypot(*ego_size)
-            reach = ca.horzcat(
-                *(ca.repmat(0.5 * ca.sqrt(r[3, 0] ** 2 + r[4, 0] ** 2) + ego_half, 1, k) for r in rel)
+            r0 = ca.horzcat(
+                *(ca.repmat(blend_start(r[3, 0], r[4, 0], ego_size, config.pair_cutoff), 1, k) for r in rel)
             )
             dist = ca.sqrt(inputs[0, :] ** 2 + inputs[1, :] ** 2)
-            r0 = reach + config.pair_cutoff
             net = far_blend_casadi(net, dist, r0, config.pair_band, config.pair_far_logit)
         logits.append(net - ca.horzcat(*gates))
     fun = ca.Function("factored_field", [pts, q], [ca.horzcat(*logits)], ["P", "q"], ["logits"])

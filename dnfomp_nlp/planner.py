@@ -141,14 +141,14 @@ class Planner:
             self.last.trajectory.t - self.t0,
         )  # the last plan on its own clock
         tau = t_new - self.t0
-        if start is None:
-            pose, speed = _pose_and_speed(own, tau)
-        else:
-            pose, speed = _check_start(start)
+        given = None if start is None else _check_start(start)
+        pose, speed = _pose_and_speed(own, tau)  # where the last plan is at tau
+        if given is not None:
+            (gx, gy, gtheta), given_speed = given
             # a heading given on another branch (a simulator's wrapped angle): the same pose, moved by
             # whole turns onto the plan's branch, so that the warm start's headings stay continuous
-            planned = _pose_and_speed(own, tau)[0][2]
-            pose = (pose[0], pose[1], planned + math.remainder(pose[2] - planned, 2 * math.pi))
+            pose = (gx, gy, pose[2] + math.remainder(gtheta - pose[2], 2 * math.pi))
+            speed = given_speed
         state = self._state
         guess = _remainder(own, tau, pose, self.n_poses)
         problem = goal_on_branch(

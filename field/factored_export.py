@@ -197,26 +197,36 @@ def existence_gate(t: np.ndarray, start: np.ndarray, end: np.ndarray, sharpness:
     return Gate(depth * (1.0 - w), -depth * dw, -depth * d2w)
 
 
+def blend_start(length, width, ego_size: tuple[float, float], cutoff: float):
+    """Centre distance (m) where the far-field blend starts for an obstacle of ``length`` x ``width``
+    (m; numbers, numpy arrays or CasADi expressions): both half-diagonals plus ``cutoff``, so the
+    rectangles are at least ``cutoff`` apart beyond it."""
+    return 0.5 * ((length * length + width * width) ** 0.5 + math.hypot(*ego_size)) + cutoff
+
+
+def _weight(s):
+    """``1 - S(s)``, S the quintic smoothstep ``s^3 (10 - 15 s + 6 s^2)`` (numpy or CasADi)."""
+    return 1 - s * s * s * (10 + s * (6 * s - 15))
+
+
 def far_weight(d: np.ndarray, r0: np.ndarray, band: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The network's weight ``w`` in the far-field blend ``F = c + w (F_net - c)`` and dw/dd, d2w/dd2.
 
-    d: centre distances (m); r0: where the blend starts (m, broadcast to d). ``w = 1 - S(s)``,
-    ``s = (d - r0) / band`` clipped to [0, 1], S the quintic smoothstep ``s^3 (10 - 15 s + 6 s^2)``,
-    whose first and second derivatives vanish at both ends: F stays twice continuously
-    differentiable. The shipped pair field is within [-8.3, -7.4] once the rectangles are 2 m apart
-    (400k random sizes and poses), next to its training target's clip of -8 there.
+    d: centre distances (m); r0: where the blend starts (m, broadcast to d, :func:`blend_start`).
+    ``w = 1 - S(s)``, ``s = (d - r0) / band`` clipped to [0, 1], S the quintic smoothstep
+    ``s^3 (10 - 15 s + 6 s^2)``, whose first and second derivatives vanish at both ends: F stays twice
+    continuously differentiable. The shipped pair field is within [-8.3, -7.4] once the rectangles
+    are 2 m apart (400k random sizes and poses), next to its training target's clip of -8 there.
     """
     s = np.clip((d - r0) / band, 0.0, 1.0)
-    w = 1.0 - s * s * s * (10.0 + s * (6.0 * s - 15.0))
     dw = -30.0 * s * s * (1.0 - s) ** 2 / band
     d2w = -60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (band * band)
-    return w, dw, d2w
+    return _weight(s), dw, d2w
 
 
 def far_blend_casadi(net, dist, r0, band: float, far: float):
     """``far + w (net - far)`` with :func:`far_weight`'s w, on CasADi expressions (element-wise)."""
-    s = ca.fmin(ca.fmax((dist - r0) / band, 0), 1)
-    return far + (1 - s * s * s * (10 + s * (6 * s - 15))) * (net - far)
+    return far + _weight(ca.fmin(ca.fmax((dist - r0) / band, 0), 1)) * (net - far)
 
 
 @dataclass(frozen=True)
@@ -337,8 +347,7 @@ class FactoredEvaluator:
             if lay.pair_cutoff is None:
                 live = np.arange(m * k)
             else:
-                reach = 0.5 * (np.hypot(sizes[:, 0], sizes[:, 1]) + math.hypot(*lay.ego_size))
-                r0 = np.repeat(reach + lay.pair_cutoff, k)
+                r0 = np.repeat(blend_start(sizes[:, 0], sizes[:, 1], lay.ego_size, lay.pair_cutoff), k)
                 dist = np.hypot(pair_x[:, 0], pair_x[:, 1])
                 live = np.flatnonzero(dist < r0 + lay.pair_band)
                 pair_x = pair_x[live]
