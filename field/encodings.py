@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from field import grid_kernel
 from field.jet import CasadiOps, JetOps, TorchOps, jet_inputs
 
 
@@ -162,6 +163,9 @@ class _FrozenOps(FrozenEncoding):
     n_var: int
 
     def encode(self, x, with_jac):
+        compiled = self._compiled()
+        if compiled is not None:
+            return self._compiled_encode(compiled, x, with_jac)
         if not with_jac:
             return self.formula(NumpyOps(), x, self.params), None, None
         if x.shape[0] <= SX_BATCH_MAX:
@@ -183,8 +187,31 @@ class _FrozenOps(FrozenEncoding):
             jac = ca.jacobian(z, v)
             hess = ca.jacobian(ca.vec(jac), v)
             one = ca.Function("encoding_derivatives", [xs], [z, ca.densify(jac), ca.densify(hess)])
-            self.__dict__["_sx_cache"] = {"one": one}
+            value = ca.Function("encoding_features", [xs], [z])
+            self.__dict__["_sx_cache"] = {"one": one, "value": value}
         return self.__dict__["_sx_cache"]
+
+    def _compiled(self):
+        """The features alone and with derivatives as compiled batch functions (``field.compiled``),
+        or None where nothing can be compiled (then the jets and the SX machine serve)."""
+        if "_sx_compiled" not in self.__dict__:
+            from field.compiled import batch_function  # field.cache imports this module
+
+            fns = self._sx_functions()
+            value, derivs = batch_function(fns["value"]), batch_function(fns["one"])
+            self.__dict__["_sx_compiled"] = None if value is None or derivs is None else (value, derivs)
+        return self.__dict__["_sx_compiled"]
+
+    def _compiled_encode(self, compiled, x, with_jac):
+        """:meth:`encode` by the compiled functions: the same expression graph as the SX path, in C."""
+        n, d, nz = x.shape[0], self.n_var, self.n_features
+        if not with_jac:
+            return compiled[0](x)[0], None, None
+        z, jac, hess = compiled[1](x)
+        # per sample, column-major: jac[f + nz a] (nz x d), hess[(f + nz a) + nz d b] (nz d x d)
+        tz = jac.reshape(n, d, nz)
+        pieces = hess.reshape(n, d, d, nz).transpose(0, 3, 2, 1)  # (n, nz, d, d): [i, f, a, b]
+        return z, tz, pieces
 
     def _sx_encode(self, x: np.ndarray):
         """:meth:`encode` with derivatives from CasADi's SX virtual machine: for a few dozen samples several
@@ -611,23 +638,42 @@ class _FrozenGrid(FrozenEncoding):
         idx = (ix[:, None, None] + off[None, :, None]) * self.nodes[1] + (iy[:, None, None] + off)
         return self.grid[idx.reshape(-1, 16)].reshape(-1, 4, 4, self.grid.shape[1]), sx, sy, in_x, in_y
 
-    def encode(self, x, with_jac):
+    def _spline(self, x, with_jac):
+        """g(x, y) (K, C) and, with_jac, its derivatives in the cell-local coordinates (gx, gy, gxx,
+        gxy, gyy) and the inside-the-bounds flags: by the compiled kernel (``field.grid_kernel``)
+        where it is available, else by numpy (the same sums)."""
+        if grid_kernel.available():
+            out, inside = grid_kernel.grid_encode(
+                x, self.grid, self.nodes[1], self.bounds[0], self.bounds[1], self.h, self.cells,
+                int(with_jac),
+            )
+            if not with_jac:
+                return out, None, None
+            return out[:, 0], np.moveaxis(out[:, 1:], 1, 0), (inside[:, 0], inside[:, 1])
         ctrl, sx, sy, in_x, in_y = self._gather(x)
         k, c = x.shape[0], self.grid.shape[1]
         ctrl = ctrl.reshape(k, 16, c)
         wx, dwx, d2wx = _bspline_weights(sx)
         wy, dwy, d2wy = _bspline_weights(sy)
-        ht = x[:, 2:3] * self.mult
-        cos_h, sin_h = np.cos(ht), np.sin(ht)
         if not with_jac:
-            g = ((wx[:, :, None] * wy[:, None, :]).reshape(k, 1, 16) @ ctrl)[:, 0, :]
-            return np.concatenate([g, cos_h, sin_h], axis=1), None, None
+            return ((wx[:, :, None] * wy[:, None, :]).reshape(k, 1, 16) @ ctrl)[:, 0, :], None, None
         # the value and its five derivatives as one batched product of the tensor-product weights
         # (K, 6, 16) with the cell's control points (K, 16, C); separate einsums cost 6x more
         ax = np.stack([wx, dwx, wx, d2wx, dwx, wx], axis=1)  # (K, 6, 4)
         ay = np.stack([wy, wy, dwy, wy, dwy, d2wy], axis=1)
         weights = (ax[..., :, None] * ay[..., None, :]).reshape(k, 6, 16)
-        g, gx, gy, hxx, hxy, hyy = np.moveaxis(weights @ ctrl, 1, 0)
+        g, *rest = np.moveaxis(weights @ ctrl, 1, 0)
+        return g, rest, (in_x, in_y)
+
+    def encode(self, x, with_jac):
+        k, c = x.shape[0], self.grid.shape[1]
+        ht = x[:, 2:3] * self.mult
+        cos_h, sin_h = np.cos(ht), np.sin(ht)
+        g, rest, flags = self._spline(x, with_jac)
+        if not with_jac:
+            return np.concatenate([g, cos_h, sin_h], axis=1), None, None
+        gx, gy, hxx, hxy, hyy = rest
+        in_x, in_y = flags
         z = np.concatenate([g, cos_h, sin_h], axis=1)
         # d/dx = (1 / h) d/ds inside the bounds, 0 outside (clamped)
         fx, fy = (in_x / self.h)[:, None], (in_y / self.h)[:, None]

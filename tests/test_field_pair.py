@@ -167,21 +167,21 @@ def test_shipped_field_parity_and_hessian_blocks():
 
 @pytest.mark.parametrize("n", [1, 17, 96, 97, 300])
 def test_encoding_derivatives_from_casadi_sx_equal_the_jets(n):
-    """Small batches take the encoding's derivatives from a mapped CasADi SX function, large ones from
-    the numpy jets (encodings.SX_BATCH_MAX): the same features, tangents and Hessians either way."""
-    from field.encodings import SX_BATCH_MAX
+    """The encoding's derivatives three ways: the compiled SX function (``field.compiled``, used when a
+    C compiler is there), CasADi's SX machine (small batches without one, encodings.SX_BATCH_MAX) and
+    the numpy jets: the same features, tangents and Hessians."""
     from field.jet import JetOps, jet_inputs
     from field.kernels import freeze
 
     enc = freeze(load_pair_field(), None, 3).encoding
     x = _samples(n)
-    z, tz, h = enc.encode(x, True)
     jet = enc.formula(JetOps(), jet_inputs(x, 3), enc.params)
     g, hj = jet.full(3)
-    assert (n <= SX_BATCH_MAX) == ("_sx_cache" in enc.__dict__)
-    np.testing.assert_allclose(z, jet.v, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tz, np.swapaxes(g, 1, 2), rtol=0, atol=1e-11)
-    np.testing.assert_allclose(h, hj, rtol=0, atol=1e-10 * max(1.0, float(np.abs(hj).max())))
+    ways = [enc.encode(x, True), enc._sx_encode(x)]
+    for z, tz, h in ways:
+        np.testing.assert_allclose(z, jet.v, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(tz, np.swapaxes(g, 1, 2), rtol=0, atol=1e-11)
+        np.testing.assert_allclose(h, hj, rtol=0, atol=1e-10 * max(1.0, float(np.abs(hj).max())))
 
 
 def test_smooth_relu_export_matches_torch_with_the_same_substitution():

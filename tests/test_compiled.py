@@ -1,0 +1,102 @@
+"""Compiled kernels (field.compiled, field.grid_kernel): the same numbers as the SX / numpy paths,
+cached on disk, and a clean fallback when compiling is off. Real compiles with the system C compiler."""
+
+from __future__ import annotations
+
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from field import compiled, grid_kernel
+from field.encodings import GridMapEncoding, JetOps, jet_inputs
+from field.kernels import freeze
+from field.pair import load_pair_field
+
+pytestmark = pytest.mark.skipif(not compiled.enabled(), reason="no C compiler")
+
+
+def _pair_inputs(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack(
+        [rng.uniform(-8, 8, (n, 2)), rng.uniform(-4, 4, n), rng.uniform(1.0, 6.0, (n, 2)),
+         rng.uniform(2.0, 6.0, n), rng.uniform(1.0, 3.0, n)]
+    )
+
+
+def test_batch_function_equals_casadi_and_is_cached(tmp_path, monkeypatch):
+    monkeypatch.setenv("DNFOMP_CACHE_DIR", str(tmp_path))
+    x = ca.SX.sym("x", 3)
+    fn = ca.Function("probe_fn", [x], [ca.vertcat(ca.sin(x[0]) * x[1], ca.exp(x[2]) - x[0] ** 3),
+                                       ca.densify(ca.jacobian(ca.sin(x[0]) * x[1], x))])
+    ev = compiled.batch_function(fn)
+    assert ev is not None
+    assert len(list((tmp_path / "compiled").glob("probe_fn-*.so"))) == 1  # written to the cache
+    xs = np.random.default_rng(3).normal(size=(37, 3))
+    out0, out1 = ev(xs)
+    # the mapped outputs side by side (r x 37 c); each sample's block in column-major order
+    want = [
+        np.asarray(o.full()).reshape(o.size1(), 37, -1).transpose(1, 2, 0).reshape(37, -1)
+        for o in fn.map(37)(ca.DM(xs.T))
+    ]
+    np.testing.assert_allclose(out0, want[0], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(out1, want[1], rtol=0, atol=1e-14)
+    again = compiled.batch_function(fn)  # loaded from the file this time
+    np.testing.assert_array_equal(again(xs)[0], out0)
+    with pytest.raises(ValueError, match="shape"):
+        ev(xs[:, :2])
+
+
+def test_pair_encoding_compiled_equals_jets():
+    enc = freeze(load_pair_field(None), None, 3).encoding
+    assert enc._compiled() is not None
+    x = _pair_inputs(150)
+    z, tz, pieces = enc.encode(x, True)
+    jet = enc.formula(JetOps(), jet_inputs(x, enc.n_var), enc.params)
+    g, h = jet.full(enc.n_var)
+    np.testing.assert_allclose(z, jet.v, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tz, np.swapaxes(g, 1, 2), rtol=0, atol=1e-12)
+    dz = np.random.default_rng(1).normal(size=z.shape)
+    want = np.einsum("kn,knab->kab", dz, h)
+    np.testing.assert_allclose(enc.curvature(dz, pieces), want, rtol=0, atol=1e-11)
+    value, _, _ = enc.encode(x, False)
+    np.testing.assert_allclose(value, jet.v, rtol=0, atol=1e-12)
+
+
+def test_grid_kernel_equals_numpy_inside_and_clamped():
+    enc = GridMapEncoding(bounds=(0.0, 0.0, 30.0, 20.0), spacing=1.0, channels=8, seed=4).freeze()
+    rng = np.random.default_rng(2)
+    # a third of the samples outside the bounds: clamped values, zero spatial derivatives
+    x = np.column_stack([rng.uniform(-5, 35, 300), rng.uniform(-5, 25, 300), rng.uniform(-4, 4, 300)])
+    assert grid_kernel.available()
+    fast = enc.encode(x, True), enc.encode(x, False)[0]
+    saved = list(grid_kernel._LIB)
+    grid_kernel._LIB[:] = [(None, None)]  # the numpy path
+    try:
+        slow = enc.encode(x, True), enc.encode(x, False)[0]
+    finally:
+        grid_kernel._LIB[:] = saved
+    (zf, tf, pf), vf = fast
+    (zs, ts, ps), vs = slow
+    np.testing.assert_allclose(zf, zs, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(tf, ts, rtol=0, atol=1e-13)
+    for a, b in zip(pf, ps, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(vf, vs, rtol=0, atol=1e-14)
+    outside = (x[:, 0] < 0) | (x[:, 0] > 30)
+    assert outside.any() and np.all(tf[outside, 0, :8] == 0)
+
+
+def test_compile_off_falls_back_with_one_warning(tmp_path, monkeypatch):
+    monkeypatch.setenv("DNFOMP_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(compiled.COMPILE_ENV, "0")
+    monkeypatch.setattr(compiled, "_WARNED", set())
+    x = ca.SX.sym("x", 2)
+    fn = ca.Function("probe_off", [x], [x * 2])
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert compiled.batch_function(fn) is None
+        assert compiled.batch_function(fn) is None
+    assert sum(issubclass(w.category, compiled.CompileWarning) for w in seen) == 1
+    assert not (tmp_path / "compiled").exists()
