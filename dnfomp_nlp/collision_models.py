@@ -34,7 +34,9 @@ class CollisionModel:
 
     def __init__(self) -> None:
         self.seconds = 0.0
-        self.one_off_seconds = 0.0  # training that later plans on the same map reuse (cached)
+        # work that later plans reuse from the disk cache (a first-time map field, a C compile), s
+        self.one_off_seconds = 0.0
+        self.one_offs: dict[str, float] = {}  # the same by kind ("map_field", "compile")
 
     def build(self, problem, config) -> Nlp:
         raise NotImplementedError
@@ -55,7 +57,7 @@ class CollisionModel:
     def fork(self) -> CollisionModel:
         """A copy for a later plan (a replan): adapting or retargeting it leaves this one as it is."""
         twin = copy.copy(self)
-        twin.seconds = 0.0
+        twin.seconds, twin.one_off_seconds, twin.one_offs = 0.0, 0.0, {}
         return twin
 
     @property
@@ -189,6 +191,7 @@ class FactoredField(CollisionModel):
             self.seconds += elapsed
         else:
             self.one_off_seconds += elapsed
+            self.one_offs["map_field"] = elapsed
         self.pair_field = load_pair_field(self.fc.pair_path)
         self.ego_size = (guarded.ego.length, guarded.ego.width)
         self.grid = factored.obstacle_grid(scenario, self.fc)
@@ -269,7 +272,11 @@ class FactoredField(CollisionModel):
         weights = config.weights
         if self._beta() is not None:
             weights = dataclasses.replace(weights, softplus_beta=self._beta())
-        return build_nlp(problem, weights, fn, config.nlp, field_params=self.params())
+        analytic, seconds = factored.analytic_part(problem, weights, config.nlp, self.fc)
+        if seconds:
+            self.one_offs["compile"] = self.one_offs.get("compile", 0.0) + seconds
+            self.one_off_seconds += seconds
+        return build_nlp(problem, weights, fn, config.nlp, analytic=analytic, field_params=self.params())
 
     def before_round(self, nlp: Nlp, first: bool) -> Nlp:
         beta = self._beta()

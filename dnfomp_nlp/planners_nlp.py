@@ -277,6 +277,7 @@ def solve_round(
     t_start: perf_counter() when the plan started (for the trace's wall times)."""
     cfg = state.config
     t0 = time.perf_counter()
+    one_off = state.model.one_off_seconds  # a first-time compile in the build is reported apart
     if state.nlp is None:
         state.nlp = state.model.build(state.problem, cfg)
         first = True
@@ -285,7 +286,7 @@ def solve_round(
     state.nlp = state.model.before_round(state.nlp, first)
     state.solver.prepare(state.nlp, state.warm is not None)
     nlp = state.nlp.with_trust_region(z0, _trust_radius(state.nlp, cfg.loop))
-    timings.build += time.perf_counter() - t0
+    timings.build += time.perf_counter() - t0 - (state.model.one_off_seconds - one_off)
     t0 = time.perf_counter()
     res = state.solver.solve(nlp, z0, state.warm)
     started = t0 - t_start
@@ -326,15 +327,18 @@ def _better(a: RoundOutcome | None, b: RoundOutcome) -> bool:
 def run_rounds(
     state: LoopState, z0: np.ndarray, timings: Timings, max_rounds: int, t_start: float, budget_s: float
 ) -> tuple[RoundOutcome, list[RoundOutcome]]:
-    """Rounds until one is valid, the model has nothing left to try, the budget is spent or
-    ``max_rounds`` ran; the best and all of them."""
+    """Rounds until one is valid, the model has nothing left to try, the budget is spent (s, not
+    counting the model's one-offs: a first-time map field or compile) or ``max_rounds`` ran; the best
+    and all of them."""
     best, outcomes = None, []
+    one_off = state.model.one_off_seconds
     for r in range(max_rounds):
         out = solve_round(state, z0, r, timings, t_start)
         outcomes.append(out)
         if _better(best, out):
             best = out
-        if out.valid or time.perf_counter() - t_start > budget_s or r + 1 == max_rounds:
+        spent = time.perf_counter() - t_start - (state.model.one_off_seconds - one_off)
+        if out.valid or spent > budget_s or r + 1 == max_rounds:
             break
         seconds = state.model.seconds
         adapted = state.model.adapt(out.result.poses, out.report)
@@ -363,6 +367,7 @@ def run_nlp_outer_loop(
     timings.field_training += model.seconds
     state = LoopState(config=config, solver=solver, problem=problem, model=model, guarded=guarded, seed=seed)
     budget = loop.time_budget_s + model.one_off_seconds  # a first-time map field does not eat the budget
+    # (one-offs during the rounds, a first-time compile, are left out of the budget by run_rounds)
     best, outcomes = run_rounds(state, pack(initial.poses), timings, loop.n_rounds, t_start, budget)
     res = best.result
     state.poses, state.warm = res.poses, res.warm
@@ -382,8 +387,8 @@ def run_nlp_outer_loop(
         "solver": solver.name,
     }
     out_timings = timings.as_dict()
-    if model.one_off_seconds:
-        out_timings["map_field_one_off"] = model.one_off_seconds
+    for kind, seconds in model.one_offs.items():  # map_field_one_off, compile_one_off
+        out_timings[f"{kind}_one_off"] = seconds
     return MethodOutput(
         trajectory=Trajectory.from_poses(plan_poses),
         status=res.status,

@@ -57,6 +57,12 @@ class NoPathError(ValueError):
     """No initial path connects the start to the goal on the static map."""
 
 
+def one_off_seconds(timings: dict[str, float]) -> float:
+    """Seconds of a plan's one-offs (the ``*_one_off`` timings: a first-time map field, a first-time C
+    compile), work that every later plan on this machine reuses from the disk cache."""
+    return float(sum(v for k, v in timings.items() if k.endswith("_one_off")))
+
+
 def plan_status(solver_status: Status, collision_free: bool, at_goal: bool) -> str:
     """The plan's verdict (one of :data:`PLAN_STATUSES`) from its verification and the solver's status."""
     if not collision_free:

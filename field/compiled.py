@@ -1,28 +1,32 @@
-"""Per-sample CasADi functions compiled to C and run over a batch in one call (ctypes).
+"""CasADi functions compiled to C: batch kernels (ctypes) and drop-in externals.
 
-The pair encoding's features and their first and second derivatives are a few hundred scalar
-operations per sample. numpy pays per operation (the jets: about 1.8 ms a batch whatever its size up
-to a hundred samples), CasADi's SX virtual machine per instruction (about 17 us a sample); the same
-function as C, called in a loop over the batch, costs well under a microsecond a sample. So the
-function is written out by CasADi's code generator, compiled once with the system C compiler and
-kept in the user cache (``compiled/<key>.so`` beside the map fields, ``field.cache``), the key a hash
+Two uses. The pair encoding's features and their first and second derivatives are a few hundred
+scalar operations per sample: numpy pays per operation (the jets: about 1.8 ms a batch whatever its
+size up to a hundred samples), CasADi's SX virtual machine per instruction (about 17 us a sample);
+the same function as C, called in a loop over the batch (:func:`batch_function`), costs well under a
+microsecond a sample. And the NLP's analytic Lagrangian Hessian, which IPOPT evaluates every
+iteration, runs 3.7x faster as C than in the SX machine (:func:`compiled_function`, a
+``casadi.external`` with the same inputs and outputs).
+
+The C is written by CasADi's code generator, compiled once with the system C compiler and kept in
+the user cache (``compiled/<name>-<key>.so`` beside the map fields, ``field.cache``), the key a hash
 of the function's serialised form, the CasADi version and the compiler flags: the next process, and
-every later plan, loads it in milliseconds.
-
-The compiled code computes exactly what the SX function computes (the same expression graph; tests
-compare them to 1e-12). Nothing depends on it: without a C compiler, with
-``$DNFOMP_NLP_COMPILE=0``, or when a compile fails, :func:`batch_function` returns None and callers
-keep their numpy or SX path (with one :class:`CompileWarning` per process saying why).
+every later plan, loads it in milliseconds. The compiled code computes what the SX function computes
+(the same expression graph; tests compare them to 1e-12). Nothing depends on it: without a C
+compiler, with ``$DNFOMP_NLP_COMPILE=0``, or when a compile fails, the functions here return None and
+callers keep their numpy or SX path (with one :class:`CompileWarning` per process saying why).
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -32,8 +36,9 @@ import numpy as np
 
 #: set to 0 to never compile (every caller then uses its numpy / SX path)
 COMPILE_ENV = "DNFOMP_NLP_COMPILE"
-#: compiler flags (part of the cache key). -O1 compiles the pair encoding's derivatives in about a
-#: second; -O2/-O3 took several times longer for no measurable gain on these straight-line functions
+#: compiler flags (part of the cache key). -O1: the pair encoding's derivatives compile in 0.3 s, the
+#: analytic Hessian of N = 100 poses (81k SX instructions) in 10 s and runs in 0.18 ms; -O0 took 4 s
+#: for 0.30 ms, -Os 15 s for 0.19 ms (SX machine: 0.70 ms)
 CFLAGS = ("-O1", "-shared", "-fPIC")
 FORMAT = "field.compiled/1"
 
@@ -78,14 +83,18 @@ def _warn_once(why: str) -> None:
 
 
 def enabled() -> bool:
-    """Compiling is allowed ($DNFOMP_NLP_COMPILE is not 0) and a C compiler is on the PATH."""
-    if os.environ.get(COMPILE_ENV, "1").strip() in ("0", "false", "no", "off"):
+    """Compiled code is allowed ($DNFOMP_NLP_COMPILE is not 0) and a C compiler is on the PATH.
+
+    Read at every use (the kernels check it per call), so a process can switch between the compiled
+    and the numpy/SX paths by setting the variable (``scripts/bench_compiled.py`` does, for A/B)."""
+    if os.environ.get(COMPILE_ENV, "1").strip().lower() in ("0", "false", "no", "off"):
         return False
-    return _compiler() is not None
+    return _compiler(os.environ.get("CC", "cc")) is not None
 
 
-def _compiler() -> str | None:
-    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+@functools.lru_cache(maxsize=4)
+def _compiler(name: str) -> str | None:
+    return shutil.which(name) or shutil.which("gcc")
 
 
 def _compile(source: str, so: Path) -> None:
@@ -95,38 +104,70 @@ def _compile(source: str, so: Path) -> None:
         src, out = Path(tmp) / "kernel.c", Path(tmp) / "kernel.so"
         src.write_text(source)
         done = subprocess.run(
-            [_compiler(), *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True
+            [_compiler(os.environ.get("CC", "cc")), *CFLAGS, "-o", str(out), str(src), "-lm"],
+            capture_output=True,
+            text=True,
         )
         if done.returncode != 0:
             raise RuntimeError(done.stderr.strip().splitlines()[-1] if done.stderr.strip() else "cc failed")
         os.replace(out, so)
 
 
-def _generated(fn: ca.Function) -> str:
-    """CasADi's C for ``fn`` with the batch driver appended."""
+def _generated(fn: ca.Function, driver: bool = True) -> str:
+    """CasADi's C for ``fn`` (with the batch driver appended)."""
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator("kernel.c", {"with_header": False, "casadi_int": "long long int"})
         gen.add(fn)
         gen.generate(str(Path(tmp)) + os.sep)
-        return (Path(tmp) / "kernel.c").read_text() + _DRIVER.format(name=fn.name())
+        text = (Path(tmp) / "kernel.c").read_text()
+    return text + _DRIVER.format(name=fn.name()) if driver else text
+
+
+def _shared_object(name: str, source: Callable[[], str], key: str) -> tuple[Path | None, float]:
+    """The path of the shared library ``name``-``key`` in the cache, compiled from ``source()`` if it is
+    not there yet, and the seconds that compile took (0 when it was there); (None, s) when compiling
+    is off or fails (with one CompileWarning)."""
+    if not enabled():
+        _warn_once("no C compiler, or $DNFOMP_NLP_COMPILE=0")
+        return None, 0.0
+    from field.cache import default_cache_dir  # field.cache imports the encodings, which use this
+
+    so = default_cache_dir() / "compiled" / f"{name}-{key}.so"
+    t0 = time.perf_counter()
+    if so.exists():
+        return so, 0.0
+    try:
+        _compile(source(), so)
+    except (OSError, RuntimeError, subprocess.SubprocessError) as err:
+        _warn_once(f"{type(err).__name__}: {err}")
+        return None, time.perf_counter() - t0
+    return so, time.perf_counter() - t0
 
 
 def library(name: str, source: Callable[[], str], key: str) -> ctypes.CDLL | None:
     """The shared library ``name``-``key`` from the cache, compiled from ``source()`` the first time;
     None (with one CompileWarning) when compiling is off or fails."""
-    if not enabled():
-        _warn_once("no C compiler, or $DNFOMP_NLP_COMPILE=0")
-        return None
-    from field.cache import default_cache_dir  # field.cache imports the encodings, which use this
-
-    so = default_cache_dir() / "compiled" / f"{name}-{key}.so"
+    so, _ = _shared_object(name, source, key)
     try:
-        if not so.exists():
-            _compile(source(), so)
-        return ctypes.CDLL(str(so))
-    except (OSError, RuntimeError, subprocess.SubprocessError) as err:
+        return None if so is None else ctypes.CDLL(str(so))
+    except OSError as err:
         _warn_once(f"{type(err).__name__}: {err}")
         return None
+
+
+def compiled_function(fn: ca.Function) -> tuple[ca.Function | None, float]:
+    """``fn`` as a CasADi external of its generated C (same inputs, outputs and numbers; no
+    derivatives: use it where CasADi only evaluates), and the seconds a first-time compile took;
+    (None, s) where nothing can be compiled (see the module docstring)."""
+    key = source_key(fn.serialize())
+    so, seconds = _shared_object(fn.name(), lambda: _generated(fn, driver=False), key)
+    if so is None:
+        return None, seconds
+    try:
+        return ca.external(fn.name(), str(so)), seconds
+    except RuntimeError as err:
+        _warn_once(f"{type(err).__name__}: {err}")
+        return None, seconds
 
 
 def source_key(*parts: str) -> str:
@@ -173,4 +214,7 @@ def batch_function(fn: ca.Function) -> Callable[[np.ndarray], list[np.ndarray]] 
     return evaluate
 
 
-__all__ = ["CFLAGS", "COMPILE_ENV", "CompileWarning", "batch_function", "enabled", "library", "source_key"]
+__all__ = [
+    "CFLAGS", "COMPILE_ENV", "CompileWarning", "batch_function", "compiled_function", "enabled", "library",
+    "source_key",
+]

@@ -193,10 +193,12 @@ class _FrozenOps(FrozenEncoding):
 
     def _compiled(self):
         """The features alone and with derivatives as compiled batch functions (``field.compiled``),
-        or None where nothing can be compiled (then the jets and the SX machine serve)."""
-        if "_sx_compiled" not in self.__dict__:
-            from field.compiled import batch_function  # field.cache imports this module
+        or None where compiled code is off or cannot be built (then the jets and the SX machine serve)."""
+        from field.compiled import batch_function, enabled  # field.cache imports this module
 
+        if not enabled():
+            return None
+        if "_sx_compiled" not in self.__dict__:
             fns = self._sx_functions()
             value, derivs = batch_function(fns["value"]), batch_function(fns["one"])
             self.__dict__["_sx_compiled"] = None if value is None or derivs is None else (value, derivs)

@@ -15,7 +15,7 @@ import ctypes
 
 import numpy as np
 
-from field.compiled import library, source_key
+from field.compiled import enabled, library, source_key
 
 _SOURCE = r"""
 #include <math.h>
@@ -100,8 +100,8 @@ def _function():
 
 
 def available() -> bool:
-    """Is the compiled kernel usable in this process?"""
-    return _function() is not None
+    """Is the compiled kernel usable now (compiled code allowed, ``field.compiled.enabled``)?"""
+    return enabled() and _function() is not None
 
 
 def grid_encode(

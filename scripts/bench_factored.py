@@ -36,6 +36,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from dnfomp_nlp.planner import Planner  # noqa: E402
+from dnfomp_nlp.planning import one_off_seconds  # noqa: E402
 from dnfomp_nlp.scenario import MovingObstacle, problem_from_scenario  # noqa: E402
 from dnfomp_nlp.scenarios import SCENARIOS  # noqa: E402
 from dnfomp_nlp.traffic import TRAFFIC_CASES  # noqa: E402
@@ -90,7 +91,7 @@ def _record(result, scenario=None) -> dict:
         "collision_free": result.collision_free,
         "iterations": result.iterations,
         "rounds": _rounds(result),
-        "total_s": result.timings["total"] - result.timings.get("map_field_one_off", 0.0),
+        "total_s": result.timings["total"] - one_off_seconds(result.timings),
         "timings": result.timings,
     }
 
@@ -100,7 +101,7 @@ def run(name: str, model: str, seed: int, options: dict, shifts: tuple[float, ..
     planner = Planner(scenario, "ipopt", seed=seed, field_model=model, **options)
     cold = planner.plan()
     row = {"scenario": name, "model": model, "seed": seed, "cold": _record(cold, scenario)}
-    row["map_field_one_off_s"] = cold.timings.get("map_field_one_off", 0.0)
+    row["map_field_one_off_s"] = one_off_seconds(cold.timings)  # with a first-time C compile
     # the same plan again in this process: cached map field and (factored) cached NLP and solver
     again = Planner(scenario, "ipopt", seed=seed, field_model=model, **options).plan()
     row["again"] = _record(again, scenario)

@@ -4,7 +4,8 @@ For each built-in scenario and seed, in one process (one torch thread):
 
 - ``cold``: ``Planner.plan()`` with the configured field model (its timings: initial path, field
   training or the cached map field, NLP build, solve, verification); a map field trained for the
-  first time on a map is reported apart as a one-off (``map_field_one_off``) and excluded from
+  first time on a map and the NLP's derivatives compiled to C the first time on a machine are reported
+  apart as one-offs (``map_field_one_off``, ``compile_one_off``) and excluded from
   ``cold total``;
 - ``adam``: ``dnfomp_nlp.plan(..., "adam")`` from the same initial path, for the speed ratio and the
   cost ratio (``trajectory_cost``, the same for every method);
@@ -32,7 +33,7 @@ import sys
 from pathlib import Path
 
 from dnfomp_nlp.planner import Planner
-from dnfomp_nlp.planning import plan
+from dnfomp_nlp.planning import one_off_seconds, plan
 from dnfomp_nlp.scenario import MovingObstacle, problem_from_scenario
 from dnfomp_nlp.scenarios import SCENARIOS
 from formulations.problem import trajectory_cost
@@ -63,8 +64,9 @@ def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam
         "method": method,
         "field_model": field_model,
         "cold_status": cold.status,
-        "cold_total_s": cold.timings["total"] - cold.timings.get("map_field_one_off", 0.0),
+        "cold_total_s": cold.timings["total"] - one_off_seconds(cold.timings),
         "map_field_one_off_s": cold.timings.get("map_field_one_off", 0.0),
+        "compile_one_off_s": cold.timings.get("compile_one_off", 0.0),
         "cold_timings": cold.timings,
         "cold_cost": _cost(scenario, cold.trajectory),
     }
@@ -103,7 +105,7 @@ def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam
 
 def _summary(rows: list[dict]) -> str:
     lines = [
-        "| scenario | replanner | cold solved | cold total s (median) | one-off map field s | adam solved "
+        "| scenario | replanner | cold solved | cold total s (median) | one-off s (map field, compile) | adam solved "
         "| adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
         "| replan ms p95 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -116,7 +118,7 @@ def _summary(rows: list[dict]) -> str:
         cold = [r["cold_total_s"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)
-        one_off = max(r["map_field_one_off_s"] for r in mine)
+        one_off = max(r["map_field_one_off_s"] + r.get("compile_one_off_s", 0.0) for r in mine)
         rep_ok = sum(p["status"] == "solved" for p in reps)
         adam = "| - | - | - | - "
         if all("adam_total_s" in r for r in mine):

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from compare.options import typed_options
 from dnfomp_nlp.config import resolves
-from dnfomp_nlp.planning import NoPathError, make_config, plan
+from dnfomp_nlp.planning import NoPathError, make_config, one_off_seconds, plan
 from dnfomp_nlp.scenarios import random_city
 from dnfomp_nlp.traffic import TRAFFIC_CASES
 
@@ -81,7 +81,7 @@ def run_one(scenario_name: str, make, method: str, seed: int, options: dict | No
         "rounds": r.rounds,
         "iterations": r.iterations,
         "initial_path_s": r.timings.get("initial_path", float("nan")),
-        "one_off_s": r.timings.get("map_field_one_off", 0.0),
+        "one_off_s": one_off_seconds(r.timings),
         "total_s": r.timings["total"],
         "message": r.message,
     }

@@ -51,7 +51,7 @@ from dnfomp_nlp.commonroad.checker import PARTS, check_initial_state, check_solu
 from dnfomp_nlp.commonroad.solution import ks_states, peer_states, states_centres, write_solution  # noqa: E402
 from dnfomp_nlp.config import resolves  # noqa: E402
 from dnfomp_nlp.geometry import check_trajectory, rectangle_corners  # noqa: E402
-from dnfomp_nlp.planning import make_config, plan  # noqa: E402
+from dnfomp_nlp.planning import make_config, one_off_seconds, plan  # noqa: E402
 from dnfomp_nlp.registry import METHODS  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -128,7 +128,7 @@ def run_one(row: dict, path: Path, scenario, info, method: str, seed: int, out: 
     ones; returns what the figure needs (exported centres, verdict)."""
     t0 = time.perf_counter()
     result = plan(scenario, method=method, seed=seed, **(options or {}))
-    one_off = float(result.timings.get("map_field_one_off", 0.0))
+    one_off = one_off_seconds(result.timings)  # a first-time map field (and C compile)
     row.update(
         # the first plan on a map trains its map field once (then cached): reported apart
         plan_s=time.perf_counter() - t0 - one_off,

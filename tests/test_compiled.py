@@ -4,6 +4,7 @@ cached on disk, and a clean fallback when compiling is off. Real compiles with t
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace as dataclasses_replace
 
 import casadi as ca
 import numpy as np
@@ -100,3 +101,48 @@ def test_compile_off_falls_back_with_one_warning(tmp_path, monkeypatch):
         assert compiled.batch_function(fn) is None
     assert sum(issubclass(w.category, compiled.CompileWarning) for w in seen) == 1
     assert not (tmp_path / "compiled").exists()
+
+
+def test_compiled_analytic_derivatives_equal_the_sx_ones(road):
+    """The NLP's analytic Lagrangian Hessian compiled to C gives the SX function's numbers; the second
+    request in the process reuses it (no compile); small Hessians stay SX by default."""
+    from dnfomp_nlp import factored
+    from dnfomp_nlp.planners_nlp import IpoptPlanConfig
+
+    cfg = IpoptPlanConfig()
+    problem = dataclasses_replace(road, n_poses=12)
+    on = dataclasses_replace(cfg.factored, compile_min_instructions=0)
+    off = dataclasses_replace(on, compile_derivatives=False)
+    sx, s0 = factored.analytic_part(problem, cfg.weights, cfg.nlp, off)
+    fast, s1 = factored.analytic_part(problem, cfg.weights, cfg.nlp, on)
+    small, _ = factored.analytic_part(problem, cfg.weights, cfg.nlp, cfg.factored)  # below the default size
+    assert small.hess_lag.class_name() == "SXFunction"
+    assert s0 == 0.0 and fast.hess_lag.class_name() == "External" and sx.hess_lag.class_name() == "SXFunction"
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=sx.functions.size1_in(1))
+    ng = sx.jac_g.size1_out(0)
+    for _ in range(3):
+        z, lam = rng.normal(size=sx.nz), rng.normal(size=ng)
+        want, got = sx.hess_lag(z, p, 0.7, lam), fast.hess_lag(z, p, 0.7, lam)
+        assert want.sparsity() == got.sparsity()
+        np.testing.assert_allclose(np.array(got.nonzeros()), np.array(want.nonzeros()), rtol=1e-12, atol=1e-9)
+    other_beta = dataclasses_replace(cfg.weights, softplus_beta=1.0)  # unused by the analytic part
+    again, s2 = factored.analytic_part(problem, other_beta, cfg.nlp, on)
+    assert s2 == 0.0 and again.hess_lag is fast.hess_lag
+
+
+def test_plan_with_compiled_derivatives_is_the_same_plan():
+    """A factored plan with the compiled derivatives takes the same IPOPT iterations to the same poses
+    as with the SX ones (real IPOPT, real fields)."""
+    from small_fields import SMALL_MAP_FIELD
+
+    from dnfomp_nlp.planning import plan
+
+    options = [
+        {**SMALL_MAP_FIELD, "factored.compile_derivatives": c, "factored.compile_min_instructions": 0}
+        for c in (False, True)
+    ]
+    plans = [plan("crossing", "ipopt", seed=0, n_poses=30, **o) for o in options]
+    assert plans[0].status == plans[1].status == "solved"
+    assert plans[0].iterations == plans[1].iterations
+    np.testing.assert_allclose(plans[1].trajectory.poses, plans[0].trajectory.poses, rtol=0, atol=1e-7)
