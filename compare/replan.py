@@ -33,6 +33,13 @@ Three variants per (scenario, seed, deviation), each driven by the same simulate
   are not solved (``--restart-after``) the next one plans cold from the car's state and time.
   Time is simulated: the car waits while the planner thinks (``--latency``: it drives on with the
   old plan for the replan's measured wall time, and the next replan starts when this one is done).
+  Headway (``--headway S``, default 1 s; 0: off): every prediction the planner gets has each car
+  grown backward by S x its speed + 2 m (:func:`grown_for_headway`; capped so that the ego's
+  footprint now stays outside it), so the plans keep that time gap behind a car; the loop's first
+  plan is a cold one on the announced cars so grown (the other variants drive the plan made without
+  it). Plans are verified against the grown prediction they were made for; the fallbacks above are
+  checked against the predicted cars at their own size, and every reported collision, clearance
+  and time headway (:func:`time_headways`) is against the true cars.
 - ``open_loop``: the first plan, driven unchanged.
 - ``paper_replan``: the paper's continuous replanning (the registered method ``replan``: Adam with
   snapshots of the cars frozen every 2 s), planned on the true world (it only ever reads the cars'
@@ -96,6 +103,23 @@ ON_SCHEDULE_MPS = 0.5
 #: sampling of the true deviating car and of the predictions (s)
 TRUTH_DT = 0.1
 PREDICTION_DT = 0.25
+#: the time gap (s) the closed loop's predictions keep behind a car ahead (``--headway``): 1 s, the
+#: common urban rule of thumb for a time headway (half the 2-second rule of open roads)
+DEFAULT_HEADWAY_S = 1.0
+MAX_HEADWAY_S = 10.0
+#: with a headway on, the gap (m) also kept behind a car that stands (IDM's s0 is 2 m)
+STANDSTILL_M = 2.0
+#: a grown car's rear stays this far (m) from the ego's current footprint: more than the planner's
+#: 0.3 m safety margin (``loop.safety_margin``), so a replan never starts inside its own prediction
+HEADWAY_CLEAR_M = 0.5
+#: a grown car is at most this long (m): the shipped pair field is trained for obstacles of
+#: 0.5-20 m (``field.encodings.PairEncoding``); 1 s at 13 m/s plus the standstill gap fits
+MAX_GROWN_LENGTH_M = 20.0
+#: the time-headway measure counts a car ahead as followed within this gap (m) and heading (rad),
+#: while the ego drives at least this fast (m/s; a time gap of a standing car is not defined)
+FOLLOW_RANGE_M = 40.0
+FOLLOW_HEADING_RAD = 0.5
+FOLLOW_MIN_SPEED = 1.0
 
 
 # ============================================================================ routes and schedules
@@ -378,27 +402,145 @@ def predict_obstacle(car: CarTruth, t: float, rule: str, horizon: float) -> Movi
                           ann.existence)
 
 
+def recent_speed(obs: MovingObstacle, t: float, window: float) -> float:
+    """The fastest (m/s) ``obs`` moves over the time window [t - window, t] (s), by its samples (positions
+    are interpolated linearly between them, so each segment has one speed; before the first and after
+    the last sample it stands). 0 when no segment of its samples overlaps the window."""
+    ts = np.asarray(obs.t, dtype=float)
+    if ts.size < 2:
+        return 0.0
+    v = np.hypot(np.diff(obs.x), np.diff(obs.y)) / np.diff(ts)
+    overlaps = (ts[1:] > t - window) & (ts[:-1] <= t)
+    return float(v[overlaps].max()) if np.any(overlaps) else 0.0
+
+
+def room_behind(obs: MovingObstacle, t: float, ego: tuple[float, float, float, float, float]) -> float:
+    """How far (m) ``obs``'s footprint at time ``t`` (s) can grow backward along its heading before it
+    touches the ``ego`` footprint (x, y, theta, length, width: centre m, rad, m): inf when the ego is not
+    behind it (no part of the ego in the strip the car sweeps backward, or any part beside or ahead of
+    its rear), 0 when the ego already touches that strip at the car's rear."""
+    px, py, pth = obs.pose_at([t])[0]
+    ex, ey, eth, el, ew = (float(v) for v in ego)
+    from dnfomp_nlp.geometry import rectangle_corners
+
+    corners = rectangle_corners(np.array([ex]), np.array([ey]), np.array([eth]), el, ew)[0]
+    c, s = math.cos(pth), math.sin(pth)
+    du, dv = corners[:, 0] - px, corners[:, 1] - py
+    u, v = c * du + s * dv, -s * du + c * dv  # the ego's corners in the car's frame (u along its heading)
+    half_w, rear = 0.5 * obs.width, -0.5 * obs.length
+    # the ego polygon clipped to the strip |v| <= half_w: its corners inside and its edges' crossings
+    inside = list(u[np.abs(v) <= half_w])
+    for i in range(4):
+        j = (i + 1) % 4
+        for edge in (-half_w, half_w):
+            if (v[i] - edge) * (v[j] - edge) < 0.0:
+                inside.append(u[i] + (u[j] - u[i]) * (edge - v[i]) / (v[j] - v[i]))
+    if not inside or min(inside) >= rear:
+        return math.inf
+    return max(rear - max(inside), 0.0)
+
+
+def grown_for_headway(obs: MovingObstacle, t: float, headway_s: float, standstill_m: float = STANDSTILL_M,
+                      ego: tuple[float, float, float, float, float] | None = None,
+                      clear_m: float = HEADWAY_CLEAR_M, max_length: float = MAX_GROWN_LENGTH_M
+                      ) -> MovingObstacle:
+    """A prediction ``obs`` (made at time ``t``, s) that also covers the time gap ``headway_s`` (s) behind
+    the car: its footprint lengthened backward along its heading by ``headway_s * v + standstill_m``
+    (m), its front where it was, at every sample, so a plan that keeps clear of the grown car keeps
+    that gap to the car itself. Pure; ``obs`` itself when the growth is 0 (``headway_s`` = 0: off).
+
+    One length for the whole prediction (a MovingObstacle has one): v (m/s) is the fastest the car
+    drives in the last ``headway_s`` s up to ``t`` (:func:`recent_speed`), so a car that brakes keeps
+    the gap of its speed before braking for one time gap, and one that stands keeps only
+    ``standstill_m``; a car that speeds up gets its growth as it does (the loop predicts again at
+    10 Hz). The total length is capped at ``max_length`` m (the pair field's trained range).
+
+    ``ego`` (x, y, theta, length, width: the ego's footprint at ``t``, centre m, rad, m): the growth is
+    capped so that this footprint stays ``clear_m`` m outside the grown car (:func:`room_behind`):
+    when the ego is already closer than the gap (a cut-in, after an emergency stop) the replan
+    starts outside its prediction and the plan is asked not to close in further, rather than to
+    leave an obstacle it stands in. The cap is for the pose at ``t`` only.
+    """
+    if not (math.isfinite(headway_s) and headway_s >= 0.0):
+        raise ValueError(f"headway_s must be a finite number >= 0 s, got {headway_s}")
+    if not (math.isfinite(standstill_m) and standstill_m >= 0.0):
+        raise ValueError(f"standstill_m must be a finite number >= 0 m, got {standstill_m}")
+    if headway_s == 0.0:
+        return obs
+    growth = headway_s * recent_speed(obs, t, headway_s) + standstill_m
+    growth = min(growth, max(max_length - obs.length, 0.0))
+    if ego is not None and bool(obs.exists_at([t])[0]):
+        growth = min(growth, max(room_behind(obs, t, ego) - clear_m, 0.0))
+    if growth <= 0.0:
+        return obs
+    c, s = np.cos(obs.theta), np.sin(obs.theta)
+    return MovingObstacle(obs.length + growth, obs.width, obs.t, obs.x - 0.5 * growth * c,
+                          obs.y - 0.5 * growth * s, obs.theta, obs.existence)
+
+
+def headway_world(scenario: Scenario, headway_s: float) -> Scenario:
+    """``scenario`` with its moving cars grown for ``headway_s`` (:func:`grown_for_headway`) at its start
+    time (t = 0), each capped at the ego's start footprint: the world the closed loop's first plan is
+    made in."""
+    ego = scenario.ego
+    foot = (scenario.start.x, scenario.start.y, scenario.start.theta, ego.length, ego.width)
+    return scenario.with_moving_obstacles(
+        [grown_for_headway(o, 0.0, headway_s, ego=foot) for o in scenario.moving_obstacles])
+
+
+def time_headways(truth: Scenario, driven: Trajectory) -> np.ndarray:
+    """(K,) the time gap (s) to the car the ego follows at each pose of ``driven`` (centre poses, K >= 2),
+    NaN where it follows none: the gap along the ego's heading from its front to the rear of the
+    nearest true car ahead in its lane (heading within FOLLOW_HEADING_RAD, centre laterally within
+    half the two widths, the gap at most FOLLOW_RANGE_M m), divided by the ego's speed (from the
+    driven positions; only at FOLLOW_MIN_SPEED m/s or more)."""
+    x, y, th, tt = driven.x, driven.y, driven.theta, driven.t
+    ds = np.hypot(np.diff(x), np.diff(y))
+    s = np.concatenate([[0.0], np.cumsum(ds)])
+    v = np.gradient(s, tt)
+    ego = truth.ego
+    best = np.full(tt.size, np.inf)
+    for obs in truth.moving_obstacles:
+        p = obs.pose_at(tt)
+        du, dv = p[:, 0] - x, p[:, 1] - y
+        along = np.cos(th) * du + np.sin(th) * dv
+        across = -np.sin(th) * du + np.cos(th) * dv
+        dth = np.abs(np.remainder(p[:, 2] - th + math.pi, 2.0 * math.pi) - math.pi)
+        gap = along - 0.5 * ego.length - 0.5 * obs.length * np.cos(dth)
+        same_lane = (dth <= FOLLOW_HEADING_RAD) & (np.abs(across) <= 0.5 * (ego.width + obs.width))
+        ahead = same_lane & (along > 0.0) & (gap <= FOLLOW_RANGE_M) & obs.exists_at(tt)
+        best = np.where(ahead & (gap < best), gap, best)
+    out = np.full(tt.size, np.nan)
+    ok = np.isfinite(best) & (v >= FOLLOW_MIN_SPEED)
+    out[ok] = np.maximum(best[ok], 0.0) / v[ok]
+    return out
+
+
 def prediction_shift(old: Sequence[MovingObstacle], new: Sequence[MovingObstacle], plan: Trajectory,
-                     t: float, horizon: float, radius: float) -> float:
+                     t: float, horizon: float, radius: float, reach: Sequence[float] | None = None) -> float:
     """Largest distance (m) between the positions two predictions give over [t, t + horizon] s, counted
     only at times when the ``new`` one puts the car within ``radius`` m of the ego's ``plan`` at the
     same time: a car predicted far from where the ego will be cannot change its plan (and the
     planner's field refinement fails on a prediction that never comes near the route: see the report
-    on ``ScenarioField.retarget``); inf when the obstacle lists differ in length."""
+    on ``ScenarioField.retarget``); inf when the obstacle lists differ in length. A change of a car's
+    length counts half (its centre moves by half of it when it grows at one end). ``reach`` (m per
+    obstacle, default 0): added to ``radius`` for that car (a car grown for a headway, whose centre
+    lies its growth / 2 behind the car's own)."""
     if len(old) != len(new):
         return math.inf
     t_end = min(t + horizon, float(plan.t[-1]))
     times = t + np.arange(0.0, max(t_end - t, 0.0) + PREDICTION_DT / 2, PREDICTION_DT)
     ego = plan.at(times)
+    reach = [0.0] * len(new) if reach is None else list(reach)
     worst = 0.0
-    for a, b in zip(old, new, strict=True):
+    for a, b, extra in zip(old, new, reach, strict=True):
         if a is b:
             continue
         pa, pb = a.pose_at(times), b.pose_at(times)
-        near = np.hypot(pb[:, 0] - ego[:, 0], pb[:, 1] - ego[:, 1]) <= radius
+        near = np.hypot(pb[:, 0] - ego[:, 0], pb[:, 1] - ego[:, 1]) <= radius + extra
         if np.any(near):
             d = np.hypot(pa[near, 0] - pb[near, 0], pa[near, 1] - pb[near, 1])
-            worst = max(worst, float(np.max(d)))
+            worst = max(worst, float(np.max(d)) + 0.5 * abs(a.length - b.length))
     return worst
 
 
@@ -422,6 +564,13 @@ class LoopSettings:
     the driven trajectory for the exact check.
     restart_after: after this many replans in a row that are not "solved", plan cold from the car's
     state (see :class:`Replanner`; 0: never).
+    headway_s [s]: the time gap kept behind the cars: every prediction the planner gets is grown
+    backward by it (:func:`grown_for_headway`, with STANDSTILL_M and capped where the ego already is
+    closer); 0: off (the cars at their own size). Only the planner's prediction is grown: a plan is
+    verified against the grown cars it was given, while the fallbacks of a replan that is not solved
+    (kept / unsolved / brake) are checked against the predicted cars at their own size (a gap shorter
+    than the headway is no reason for the 1 g stop), and the simulator's crash check and every
+    reported collision and clearance are against the true cars.
     """
 
     rate_hz: float = 10.0
@@ -437,6 +586,7 @@ class LoopSettings:
     emergency_decel: float | None = None
     check_dt: float = 0.05
     restart_after: int = 3
+    headway_s: float = DEFAULT_HEADWAY_S
 
     def __post_init__(self) -> None:
         if isinstance(self.restart_after, bool) or not isinstance(self.restart_after, int) \
@@ -444,6 +594,8 @@ class LoopSettings:
             raise ValueError(f"restart_after must be an integer >= 0, got {self.restart_after!r}")
         if not (math.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 100.0):
             raise ValueError(f"rate_hz must be in (0, 100] Hz, got {self.rate_hz}")
+        if not (math.isfinite(self.headway_s) and 0.0 <= self.headway_s <= MAX_HEADWAY_S):
+            raise ValueError(f"headway_s must be between 0 and {MAX_HEADWAY_S:g} s, got {self.headway_s}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         for name in ("prediction_tolerance", "final_s", "goal_tolerance", "heading_tolerance", "extra_time"):
@@ -566,15 +718,24 @@ class Replanner:
         self.offset = 0.0
         self.failures = 0
         self.obstacles = tuple(planner.scenario.moving_obstacles)  # the planner's world, scenario clock
+        self.own_size = tuple(scenario.moving_obstacles)  # the cars at their own size (announced)
 
     def world(self) -> Scenario:
         """The scenario as the planner now sees it (its last prediction), on the scenario clock."""
         return self.scenario.with_moving_obstacles(self.obstacles)
 
-    def replan(self, t: float, start: tuple[float, float, float, float], preds, update: bool):
-        """One replan at ``t``; returns (PlanResult with its trajectory on the scenario clock, cold)."""
+    def own_size_world(self) -> Scenario:
+        """:meth:`world` with the cars at their own size (before any headway growth)."""
+        return self.scenario.with_moving_obstacles(self.own_size)
+
+    def replan(self, t: float, start: tuple[float, float, float, float], preds, update: bool,
+               own_size=None):
+        """One replan at ``t``; returns (PlanResult with its trajectory on the scenario clock, cold).
+        ``preds``: the prediction for the planner; ``own_size``: the same cars at their own size
+        (default ``preds``), kept for :meth:`own_size_world` when the prediction is updated."""
         if update:
             self.obstacles = tuple(preds)
+            self.own_size = tuple(preds if own_size is None else own_size)
         cold = self.restart_after > 0 and self.failures >= self.restart_after
         if cold:
             self.failures = 0
@@ -598,18 +759,25 @@ class Replanner:
 
 def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], current: Trajectory,
                  driver: PlanFollower, s: LoopSettings) -> tuple[dict[str, Any], Trajectory | None]:
-    """One replan at time ``t`` from the car's state; (its record, the plan to drive or None = keep)."""
-    preds = [predict_obstacle(c, t, s.prediction, s.prediction_horizon) for c in truths]
-    shift = prediction_shift(rp.obstacles, preds, current, t, s.prediction_horizon, s.relevance_radius)
-    update = shift > s.prediction_tolerance
+    """One replan at time ``t`` from the car's state; (its record, the plan to drive or None = keep).
+    The planner gets the predictions grown by ``s.headway_s`` (:func:`grown_for_headway`, capped at the
+    car's footprint now); a replan that is not solved falls back on a plan checked against the
+    predictions at the cars' own size."""
     x, y, th = car.pose
+    own = [predict_obstacle(c, t, s.prediction, s.prediction_horizon) for c in truths]
+    footprint = (x, y, th, rp.scenario.ego.length, rp.scenario.ego.width)
+    preds = [grown_for_headway(o, t, s.headway_s, ego=footprint) for o in own]
+    reach = [p.length - o.length for p, o in zip(preds, own, strict=True)]
+    shift = prediction_shift(rp.obstacles, preds, current, t, s.prediction_horizon, s.relevance_radius, reach)
+    update = shift > s.prediction_tolerance
     start = (x, y, th, max(car.v, 0.0))
     entry: dict[str, Any] = {"t": round(t, 6), "prediction_updated": bool(update),
-                             "prediction_shift": shift if math.isfinite(shift) else None}
+                             "prediction_shift": shift if math.isfinite(shift) else None,
+                             "headway_growth": max(reach, default=0.0)}
     cpu = time.process_time()
     res = None
     try:
-        res, entry["cold"] = rp.replan(t, start, preds, update)
+        res, entry["cold"] = rp.replan(t, start, preds, update, own)
     except ValueError as err:
         entry["error"] = str(err).splitlines()[0][:200]
     if res is None and update:
@@ -630,9 +798,10 @@ def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], curre
     if res.status == "solved":
         entry["decision"] = "new"
         return entry, res.trajectory
-    # not solved: the first of these that is collision-free against the prediction, else the one
-    # whose first predicted collision comes latest
-    world = rp.world()
+    # not solved: the first of these that is collision-free against the prediction (the cars at their
+    # own size: the headway is the planner's aim, not a reason to brake at 1 g), else the one whose
+    # first predicted collision comes latest
+    world = rp.own_size_world()
     options = [("kept", None, remainder_from(current, t)), ("new_unsolved", res.trajectory, res.trajectory),
                ("brake", emergency_stop(current, driver.along(x, y), car, t, s), None)]
     best, best_hit = None, -math.inf
@@ -756,6 +925,8 @@ def drive_record(truth: Scenario, result: LoopResult, settings: LoopSettings) ->
 
     driven = result.log.trajectory(settings.check_dt)
     report = check_trajectory(truth, driven)
+    gaps = time_headways(truth, driven) if driven.n >= 2 else np.full(driven.n, np.nan)
+    following = np.isfinite(gaps)
     return {
         "collision_free": bool(report.collision_free),
         "first_collision": report.first_collision,
@@ -766,6 +937,10 @@ def drive_record(truth: Scenario, result: LoopResult, settings: LoopSettings) ->
         "driving_time": float(result.driving_time),
         "max_speed": float(np.max(result.log.v)),
         "max_abs_slip": float(np.max(np.abs(result.log.slip))),
+        # the time gap to a true car ahead in the lane (:func:`time_headways`) while following one
+        "time_headway_min": float(np.min(gaps[following])) if np.any(following) else None,
+        "time_headway_median": float(np.median(gaps[following])) if np.any(following) else None,
+        "following_s": float(np.sum(following) * settings.check_dt),
         "driven": driven.to_dict(),
     }
 
@@ -879,7 +1054,7 @@ def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: s
             "true_obstacles": [c.obstacle.to_dict() for c in truths if c.deviates]}
     base = {"scenario": label, "seed": seed, "deviation": kind, "vehicle": s.vehicle,
             "method": s.method, "field_model": s.field_model, "prediction": s.loop.prediction,
-            "latency": s.loop.latency, "rate_hz": s.loop.rate_hz}
+            "latency": s.loop.latency, "rate_hz": s.loop.rate_hz, "headway_s": s.loop.headway_s}
     out = []
     for variant in s.variants:
         t0 = time.perf_counter()
@@ -890,8 +1065,19 @@ def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: s
             def make_planner(scenario, seed=seed, options=options):
                 return Planner(scenario, method=s.method, seed=seed, n_poses=s.n_poses, **options)
 
-            rp = Replanner(planner, announced, make_planner, s.loop.restart_after)
-            result = closed_loop(announced, first.trajectory, truths, car, s.loop, rp, vehicle=vehicle)
+            loop_planner, loop_first = planner, first
+            if s.loop.headway_s > 0:
+                # the loop's own first plan, cold on the announced cars grown for the headway: a warm
+                # replan at t = 0 that has to open the gap and meet a deviation at once fails more often
+                # (downtown, late: 5 of 5 at t = 0, each then an emergency stop)
+                gapped = Planner(headway_world(announced, s.loop.headway_s), method=s.method, seed=seed,
+                                 n_poses=s.n_poses, **options)
+                gapped_first = gapped.plan()
+                rec["headway_first_plan"] = gapped_first.status
+                if gapped_first.status == "solved":
+                    loop_planner, loop_first = gapped, gapped_first
+            rp = Replanner(loop_planner, announced, make_planner, s.loop.restart_after)
+            result = closed_loop(announced, loop_first.trajectory, truths, car, s.loop, rp, vehicle=vehicle)
             rec.update(replan_summary(result.replans), replans=result.replans)
         elif variant == "open_loop":
             car, vehicle = _new_car(s, announced)
@@ -925,8 +1111,9 @@ def table(records_: Sequence[dict[str, Any]]) -> str:
     """Markdown table: one row per (scenario, deviation, variant), seeds aggregated."""
     head = ("| scenario | deviation | variant | collision-free | min clearance to car m, median [min] | "
             "reached goal | driving time s | replans solved | replan wall ms median / p95 | "
-            "replan CPU ms median / p95 | not driven: kept / unsolved / brake | cold plans |")
-    rows = [head, "|" + "---|" * 12]
+            "replan CPU ms median / p95 | not driven: kept / unsolved / brake | cold plans | "
+            "time headway s, min [median] (following s) |")
+    rows = [head, "|" + "---|" * 13]
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in records_:
         groups.setdefault((r["scenario"], r["deviation"], r["variant"]), []).append(r)
@@ -942,12 +1129,17 @@ def table(records_: Sequence[dict[str, Any]]) -> str:
                for k in ("kept", "new_unsolved", "brake")}
         fallbacks = (f"{dec['kept']} / {dec['new_unsolved']} / {dec['brake']} | "
                      f"{sum(r.get('cold_plans', 0) for r in rs)} |")
+        gap_min = [r["time_headway_min"] for r in rs if r.get("time_headway_min") is not None]
+        gap_med = [r["time_headway_median"] for r in rs if r.get("time_headway_median") is not None]
+        follow = sum(r.get("following_s", 0.0) for r in rs)
+        gaps = (f" {min(gap_min):.2f} [{np.median(gap_med):.2f}] ({follow:.0f}) |" if gap_min
+                else f" - ({follow:.0f}) |")
         rows.append(
             f"| {scen} | {dev} | {variant} | {sum(r['collision_free'] for r in rs)}/{n} | "
             f"{np.median(clear):.2f} [{min(clear):.2f}] | {sum(r['reached_goal'] for r in rs)}/{n} | "
             f"{(f'{np.median(times):.1f}' if times else '-')} | {solved}/{total} | "
             f"{_ms(w['median'])} / {_ms(w['p95'])} | {_ms(c['median'])} / {_ms(c['p95'])} | "
-            + (fallbacks if variant == "closed_loop" else "- | - |"))
+            + (fallbacks if variant == "closed_loop" else "- | - |") + gaps)
     return "\n".join(rows) + "\n"
 
 
@@ -1175,6 +1367,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart-after", type=int, default=LoopSettings.restart_after,
                    help="plan cold from the car's state after this many replans in a row that are not "
                         "solved (0: never; default %(default)s)")
+    p.add_argument("--headway", type=float, default=LoopSettings.headway_s, metavar="S",
+                   help="the time gap (s) the closed loop's plans keep behind a car: the predictions are "
+                        f"grown backward by S x its speed + {STANDSTILL_M:g} m (0: off; default %(default)s)")
     p.add_argument("--latency", action="store_true",
                    help="the car drives on with the old plan while the planner thinks (its measured wall "
                         "time) instead of simulated time")
@@ -1221,8 +1416,11 @@ def resolve(args: argparse.Namespace) -> Cli:
     n_poses = args.n_poses if args.n_poses is not None else (QUICK_N_POSES if args.quick else DEFAULT_N_POSES)
     if not 3 <= n_poses <= 1000:
         raise ValueError(f"--n-poses must be between 3 and 1000, got {n_poses}")
+    if not (math.isfinite(args.headway) and 0.0 <= args.headway <= MAX_HEADWAY_S):
+        raise ValueError(f"--headway must be a time gap in [0, {MAX_HEADWAY_S:g}] s, got {args.headway}")
     loop = LoopSettings(rate_hz=args.rate, latency=args.latency, prediction=args.prediction,
-                        prediction_tolerance=args.prediction_tolerance, restart_after=args.restart_after)
+                        prediction_tolerance=args.prediction_tolerance, restart_after=args.restart_after,
+                        headway_s=args.headway)
     if args.vehicle == "st":
         from compare.vehicle import commonroad_parameters
 

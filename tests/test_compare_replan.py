@@ -423,7 +423,9 @@ def test_when_no_replan_is_safe_the_car_stops_at_its_braking_limit_and_holds_the
     truth = true_scenario(scenario, truths)
     assert not check_trajectory(truth, first).collision_free  # driven unchanged it hits the car
     car = KinematicCar()
-    result = closed_loop(scenario, first, truths, car, LoopSettings(),
+    # without a headway: the starved planner, never restarted cold, is what this test is about (with
+    # the cars grown its warm state runs out of plan after the stop, and the car stands on)
+    result = closed_loop(scenario, first, truths, car, LoopSettings(headway_s=0.0),
                          Replanner(starved, scenario, None, restart_after=0))
     assert not any(r["status"] == "solved" for r in result.replans)
     brakes = [r for r in result.replans if r["decision"] == "brake"]
