@@ -21,6 +21,7 @@ time (the plan stays near its initial path: the NLP's trust region, the road).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -272,9 +273,24 @@ def map_field_for(scenario, config: FactoredConfig):
         reach = max(m.clip_free, m.clip_inside) * m.tau
         key = f"{key}:{FOOTPRINT_DISTANCE_VERSION}"
         target = _LazyTarget(scenario, reach + 0.5)
-    return load_or_train_map_field(
+    memo = (key, tuple(scenario.bounds), config.map)
+    if config.use_cache and memo in _MAP_FIELDS:  # loaded in this process before: no file read
+        _MAP_FIELDS.move_to_end(memo)
+        return dataclasses.replace(_MAP_FIELDS[memo], loaded=True, retrained_because=None, seconds=0.0)
+    result = load_or_train_map_field(
         labels, scenario.bounds, key, config.map, use_cache=config.use_cache, target_fn=target
     )
+    if config.use_cache and result.path is not None:
+        _MAP_FIELDS[memo] = result
+        while len(_MAP_FIELDS) > _MAP_FIELDS_SIZE:
+            _MAP_FIELDS.popitem(last=False)
+    return result
+
+
+#: map fields read from (or written to) the disk cache in this process, by cache identity: a plan on
+#: a map planned before skips the file read (8-15 ms a plan); a few MB each
+_MAP_FIELDS_SIZE = 8
+_MAP_FIELDS: OrderedDict = OrderedDict()
 
 
 class _LazyTarget:
@@ -329,8 +345,6 @@ def analytic_part(problem, weights, nlp_config, config: FactoredConfig):
     little); the constraint Jacobian is not (0.13 -> 0.09 ms: not worth its 2.6 s compile). Where
     nothing can be compiled the SX function stays (the same numbers, slower).
     """
-    import dataclasses
-
     from field.compiled import compiled_function
     from formulations.nlp import build_analytic, structure
 
