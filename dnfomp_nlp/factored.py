@@ -90,8 +90,11 @@ class FactoredConfig:
     [-8.3, -7.4], where softplus_3 is below 1e-10. None: the network at every pose and slot.
     compile_derivatives, compile_min_instructions: the analytic part's Lagrangian Hessian compiled to
     C when it has at least that many SX instructions (``analytic_part``; N = 100 poses: 81k, N = 50
-    about 40k; a one-off of about 10 s per machine and NLP structure, reported as
-    ``compile_one_off``). Measured side by side (``python scripts/bench_compiled.py``): see README.
+    about 40k), reported as ``compile_one_off``. Off by default: the compile takes about 10 s per
+    machine and NLP structure, and the structure includes the desired speed, curvature limit and
+    rear-axle offset, so every CommonRoad scenario would pay it once, for plans of about 1 s; the
+    gain is 3-9 % of a replan, 2-8 % of a cold plan (``python scripts/bench_compiled.py``, "compiled"
+    against "kernels"): worth it for a long replanning session on one car and road class.
     escape_softplus_beta: the beta of the rounds after one whose plan collided (None: keep
     softplus_beta). A narrow penalty converges well in dense traffic but gives a plan that overlaps
     a car little reason to leave it; beta 1 spreads the penalty over 0.25 m. Measured: the CommonRoad
@@ -115,7 +118,7 @@ class FactoredConfig:
     pair_cutoff: float | None = 2.0
     pair_band: float = 1.0
     pair_far_logit: float = -8.0
-    compile_derivatives: bool = True
+    compile_derivatives: bool = False
     compile_min_instructions: int = 40_000
 
     def __post_init__(self) -> None:

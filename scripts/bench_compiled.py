@@ -2,10 +2,9 @@
 
 Variants, interleaved in every repeat (same process, same load):
 
-- ``compiled``: the defaults: the pair encoding and the map field's B-spline grid as compiled kernels,
-  the NLP's analytic Lagrangian Hessian compiled to C (``field.compiled``);
-- ``kernels``: the compiled kernels, the Hessian in CasADi's SX machine (``factored.compile_derivatives``
-  off);
+- ``compiled``: the pair encoding and the map field's B-spline grid as compiled kernels, and the NLP's
+  analytic Lagrangian Hessian compiled to C (``factored.compile_derivatives`` on);
+- ``kernels``: the defaults: the compiled kernels, the Hessian in CasADi's SX machine;
 - ``none``: nothing compiled (``$DNFOMP_NLP_COMPILE=0``; numpy jets and the SX machine, the previous
   release's numerics).
 

@@ -7,9 +7,10 @@ Usage (from the repository root; needs ``pip install '.[commonroad]'``)::
     python scripts/commonroad_report.py --scenarios my.xml --vehicle-type 1
 
 For each scenario file, method and seed: ``dnfomp_nlp.plan`` (the default initial path, the method,
-our exact verification; its time without the one-off map field of the first plan on a map, which is
-a column of its own), the export (``commonroad.ks_states``: KS states on the scenario's time grid from the
-recorded initial state; a peer that returns its own CommonRoad states, e.g. ``reactive``, is
+our exact verification; its time without the one-offs of the first plan on a map (its map field) or
+on a machine (the NLP's compiled Hessian), a column of their own), the export
+(``commonroad.ks_states``: KS states on the scenario's time grid from the recorded initial state;
+a peer that returns its own CommonRoad states, e.g. ``reactive``, is
 exported with those), our exact verdict on the exported trajectory (``geometry.check_trajectory``
 of its footprint centres, 5x finer densified), a CommonRoad solution file (``write_solution``) and
 CommonRoad's verdict on it (``check_solution``: ``valid_solution`` and each of its parts). The peer
@@ -67,7 +68,7 @@ COLUMNS = (
     "success",
     "status",
     "plan_s",
-    "map_field_one_off_s",
+    "one_off_s",
     "duration_s",
     "plan_collision_free",
     "exported_collision_free",
@@ -132,7 +133,7 @@ def run_one(row: dict, path: Path, scenario, info, method: str, seed: int, out: 
     row.update(
         # the first plan on a map trains its map field once (then cached): reported apart
         plan_s=time.perf_counter() - t0 - one_off,
-        map_field_one_off_s=one_off,
+        one_off_s=one_off,
         success=bool(result.success),
         status=result.status,
         duration_s=result.trajectory.duration,
@@ -227,7 +228,7 @@ def run_file(path: Path, methods, seeds, out: Path, obstacle_end: str, vehicle_t
             _journal(out, row)
             print(
                 f"  {method} seed {seed}: {row['status']} plan {_num(row['plan_s'])} s "
-                f"(+ one-off map field {_num(row['map_field_one_off_s'])} s), exported "
+                f"(+ one-off map field, compile {_num(row['one_off_s'])} s), exported "
                 f"free={row['exported_collision_free']}, CommonRoad: "
                 f"{'accepted' if row['cr_accepted'] is True else 'rejected ' + str(row['cr_failed'])} "
                 f"{row['error']}",
@@ -256,8 +257,8 @@ def summary_rows(rows: list[dict]) -> list[dict]:
                 "method": key[1],
                 "plan ok": f"{sum(bool(r['success']) for r in runs)}/{n}",
                 "median plan s": statistics.median(times) if times else math.nan,
-                "one-off map field s": max(
-                    [r["map_field_one_off_s"] for r in runs if isinstance(r["map_field_one_off_s"], float)],
+                "one-off s (map field, compile)": max(
+                    [r["one_off_s"] for r in runs if isinstance(r["one_off_s"], float)],
                     default=math.nan,
                 ),
                 "exported free (ours)": f"{sum(r['exported_collision_free'] is True for r in runs)}/{n}",

@@ -111,11 +111,12 @@ def test_compiled_analytic_derivatives_equal_the_sx_ones(road):
 
     cfg = IpoptPlanConfig()
     problem = dataclasses_replace(road, n_poses=12)
-    on = dataclasses_replace(cfg.factored, compile_min_instructions=0)
+    on = dataclasses_replace(cfg.factored, compile_derivatives=True, compile_min_instructions=0)
     off = dataclasses_replace(on, compile_derivatives=False)
     sx, s0 = factored.analytic_part(problem, cfg.weights, cfg.nlp, off)
     fast, s1 = factored.analytic_part(problem, cfg.weights, cfg.nlp, on)
-    small, _ = factored.analytic_part(problem, cfg.weights, cfg.nlp, cfg.factored)  # below the default size
+    default_size = dataclasses_replace(cfg.factored, compile_derivatives=True)
+    small, _ = factored.analytic_part(problem, cfg.weights, cfg.nlp, default_size)  # below the default size
     assert small.hess_lag.class_name() == "SXFunction"
     assert s0 == 0.0 and fast.hess_lag.class_name() == "External" and sx.hess_lag.class_name() == "SXFunction"
     rng = np.random.default_rng(5)
