@@ -146,4 +146,13 @@ def test_plan_with_compiled_derivatives_is_the_same_plan():
     plans = [plan("crossing", "ipopt", seed=0, n_poses=30, **o) for o in options]
     assert plans[0].status == plans[1].status == "solved"
     assert plans[0].iterations == plans[1].iterations
+    compile_s = plans[1].timings.get("compile_one_off", 0.0)  # 0 when this structure was compiled before
+    assert compile_s == 0.0 or plans[1].timings["build"] < compile_s  # a first compile is not build time
     np.testing.assert_allclose(plans[1].trajectory.poses, plans[0].trajectory.poses, rtol=0, atol=1e-7)
+
+
+def test_one_offs_are_summed_by_kind_and_kept_out_of_the_build_time():
+    from dnfomp_nlp.planning import one_off_seconds
+
+    assert one_off_seconds({"build": 0.2, "map_field_one_off": 40.0, "compile_one_off": 9.5}) == 49.5
+    assert one_off_seconds({"build": 0.2, "solve": 0.1}) == 0.0
