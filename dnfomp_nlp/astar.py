@@ -14,7 +14,9 @@ headings from the path direction and times at the desired speed.
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -82,7 +84,27 @@ def _shared_nodes(scenario, resolution: float, need: float):
     return free, xs, ys
 
 
+#: graphs built per process, by the free mask's bytes and the spacing: a map's free cells are the same
+#: for every plan on it (7-14 ms a build for a 300 m city map at 1 m), least recently used first out
+_GRAPHS_SIZE = 8
+_GRAPHS: OrderedDict = OrderedDict()
+
+
 def _graph(free: np.ndarray, h: float):
+    """:func:`_build_graph`, kept per process for the same free mask and spacing (read-only results)."""
+    key = (free.shape, hashlib.sha1(np.packbits(free)).digest(), float(h))
+    if key in _GRAPHS:
+        _GRAPHS.move_to_end(key)
+        return _GRAPHS[key]
+    graph, ids = _build_graph(free, h)
+    ids.setflags(write=False)  # shared between plans
+    _GRAPHS[key] = graph, ids
+    while len(_GRAPHS) > _GRAPHS_SIZE:
+        _GRAPHS.popitem(last=False)
+    return _GRAPHS[key]
+
+
+def _build_graph(free: np.ndarray, h: float):
     """Symmetric 8-connected graph (CSR) of the free cells and the cell -> node id map (-1 occupied)."""
     nx, ny = free.shape
     ids = np.full(free.shape, -1, dtype=np.int64)
