@@ -105,8 +105,8 @@ def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam
 
 def _summary(rows: list[dict]) -> str:
     lines = [
-        "| scenario | replanner | cold solved | cold total s (median) | one-off s (map field, compile) | adam solved "
-        "| adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
+        "| scenario | replanner | cold solved | cold total s (median) | one-off s (map field, compile) "
+        "| adam solved | adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
         "| replan ms p95 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
