@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections import OrderedDict
 
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from dnfomp_nlp.geometry import _static, _truncated_sdf
+from dnfomp_nlp.lru import Lru
 from dnfomp_nlp.trajectory import Trajectory
 from formulations.se2 import cumulative_arclength, wrap_angle
 
@@ -85,23 +85,19 @@ def _shared_nodes(scenario, resolution: float, need: float):
 
 
 #: graphs built per process, by the free mask's bytes and the spacing: a map's free cells are the same
-#: for every plan on it (7-14 ms a build for a 300 m city map at 1 m), least recently used first out
-_GRAPHS_SIZE = 8
-_GRAPHS: OrderedDict = OrderedDict()
+#: for every plan on it (7-14 ms a build for a 300 m city map at 1 m)
+_GRAPHS = Lru(8)
 
 
 def _graph(free: np.ndarray, h: float):
     """:func:`_build_graph`, kept per process for the same free mask and spacing (read-only results)."""
     key = (free.shape, hashlib.sha1(np.packbits(free)).digest(), float(h))
-    if key in _GRAPHS:
-        _GRAPHS.move_to_end(key)
-        return _GRAPHS[key]
+    cached = _GRAPHS.get(key)
+    if cached is not None:
+        return cached
     graph, ids = _build_graph(free, h)
     ids.setflags(write=False)  # shared between plans
-    _GRAPHS[key] = graph, ids
-    while len(_GRAPHS) > _GRAPHS_SIZE:
-        _GRAPHS.popitem(last=False)
-    return _GRAPHS[key]
+    return _GRAPHS.put(key, (graph, ids))
 
 
 def _build_graph(free: np.ndarray, h: float):

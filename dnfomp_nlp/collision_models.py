@@ -34,9 +34,17 @@ class CollisionModel:
 
     def __init__(self) -> None:
         self.seconds = 0.0
-        # work that later plans reuse from the disk cache (a first-time map field, a C compile), s
-        self.one_off_seconds = 0.0
-        self.one_offs: dict[str, float] = {}  # the same by kind ("map_field", "compile")
+        # work that later plans reuse from the disk cache, s by kind ("map_field", "compile")
+        self.one_offs: dict[str, float] = {}
+
+    @property
+    def one_off_seconds(self) -> float:
+        """All of this model's one-offs (s)."""
+        return sum(self.one_offs.values())
+
+    def one_off_timings(self) -> dict[str, float]:
+        """The one-offs as a plan's timings: ``map_field_one_off``, ``compile_one_off`` (s)."""
+        return {f"{kind}_one_off": seconds for kind, seconds in self.one_offs.items()}
 
     def build(self, problem, config) -> Nlp:
         raise NotImplementedError
@@ -57,7 +65,7 @@ class CollisionModel:
     def fork(self) -> CollisionModel:
         """A copy for a later plan (a replan): adapting or retargeting it leaves this one as it is."""
         twin = copy.copy(self)
-        twin.seconds, twin.one_off_seconds, twin.one_offs = 0.0, 0.0, {}
+        twin.seconds, twin.one_offs = 0.0, {}
         return twin
 
     @property
@@ -190,7 +198,6 @@ class FactoredField(CollisionModel):
         if self.map_loaded:
             self.seconds += elapsed
         else:
-            self.one_off_seconds += elapsed
             self.one_offs["map_field"] = elapsed
         self.pair_field = load_pair_field(self.fc.pair_path)
         self.ego_size = (guarded.ego.length, guarded.ego.width)
@@ -275,7 +282,6 @@ class FactoredField(CollisionModel):
         analytic, seconds = factored.analytic_part(problem, weights, config.nlp, self.fc)
         if seconds:
             self.one_offs["compile"] = self.one_offs.get("compile", 0.0) + seconds
-            self.one_off_seconds += seconds
         return build_nlp(problem, weights, fn, config.nlp, analytic=analytic, field_params=self.params())
 
     def before_round(self, nlp: Nlp, first: bool) -> Nlp:

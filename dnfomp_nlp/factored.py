@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from dnfomp_nlp.geometry import collision_mask, static_key
+from dnfomp_nlp.lru import Lru
 from field.export import keep_alive
 
 #: parameters per obstacle slot after its sampled poses: length, width (m), existence start, end (s)
@@ -277,23 +277,20 @@ def map_field_for(scenario, config: FactoredConfig):
         key = f"{key}:{FOOTPRINT_DISTANCE_VERSION}"
         target = _LazyTarget(scenario, reach + 0.5)
     memo = (key, tuple(scenario.bounds), config.map)
-    if config.use_cache and memo in _MAP_FIELDS:  # loaded in this process before: no file read
-        _MAP_FIELDS.move_to_end(memo)
-        return dataclasses.replace(_MAP_FIELDS[memo], loaded=True, retrained_because=None, seconds=0.0)
+    known = _MAP_FIELDS.get(memo) if config.use_cache else None
+    if known is not None:  # loaded in this process before: no file read
+        return dataclasses.replace(known, loaded=True, retrained_because=None, seconds=0.0)
     result = load_or_train_map_field(
         labels, scenario.bounds, key, config.map, use_cache=config.use_cache, target_fn=target
     )
     if config.use_cache and result.path is not None:
-        _MAP_FIELDS[memo] = result
-        while len(_MAP_FIELDS) > _MAP_FIELDS_SIZE:
-            _MAP_FIELDS.popitem(last=False)
+        _MAP_FIELDS.put(memo, result)
     return result
 
 
 #: map fields read from (or written to) the disk cache in this process, by cache identity: a plan on
 #: a map planned before skips the file read (8-15 ms a plan); a few MB each
-_MAP_FIELDS_SIZE = 8
-_MAP_FIELDS: OrderedDict = OrderedDict()
+_MAP_FIELDS = Lru(8)
 
 
 class _LazyTarget:
@@ -308,32 +305,24 @@ class _LazyTarget:
         return self.fn(poses)
 
 
-#: built factored NLPs kept per process, least recently used first out (an NLP with its solver
-#: instances is a few MB; building one costs 0.6 s, more than a warm solve)
-_NLP_CACHE_SIZE = 4
-_NLP_CACHE: OrderedDict = OrderedDict()
+#: built factored NLPs kept per process (an NLP with its solver instances is a few MB; building one
+#: costs 0.6 s, more than a warm solve), by the key of ``FactoredField.build``
+_NLP_CACHE = Lru(4)
 
 
 def cached_nlp(key):
     """The NLP cached under ``key`` (see ``FactoredField.build``), or None."""
-    nlp = _NLP_CACHE.get(key)
-    if nlp is not None:
-        _NLP_CACHE.move_to_end(key)
-    return nlp
+    return _NLP_CACHE.get(key)
 
 
 def cache_nlp(key, nlp) -> None:
     """Keep ``nlp`` under ``key`` (hashable), dropping the least recently used beyond the cache size."""
-    _NLP_CACHE[key] = nlp
-    _NLP_CACHE.move_to_end(key)
-    while len(_NLP_CACHE) > _NLP_CACHE_SIZE:
-        _NLP_CACHE.popitem(last=False)
+    _NLP_CACHE.put(key, nlp)
 
 
-#: compiled derivatives of analytic parts per process (structure, weights but the penalty's softplus
-#: beta, which the analytic part does not use, and config), least recently used first out
-_COMPILED_CACHE_SIZE = 8
-_COMPILED_CACHE: OrderedDict = OrderedDict()
+#: compiled Hessians of analytic parts per process (None: it could not be compiled), by structure,
+#: weights but the penalty's softplus beta (which the analytic part does not use) and config
+_COMPILED_CACHE = Lru(8)
 
 
 def analytic_part(problem, weights, nlp_config, config: FactoredConfig):
@@ -356,12 +345,11 @@ def analytic_part(problem, weights, nlp_config, config: FactoredConfig):
         return part, 0.0
     key = (structure(problem), dataclasses.replace(weights, softplus_beta=0.0), nlp_config)
     seconds = 0.0
-    if key not in _COMPILED_CACHE:
-        _COMPILED_CACHE[key], seconds = compiled_function(part.hess_lag)
-        while len(_COMPILED_CACHE) > _COMPILED_CACHE_SIZE:
-            _COMPILED_CACHE.popitem(last=False)
-    _COMPILED_CACHE.move_to_end(key)
-    hess = _COMPILED_CACHE[key]
+    if key in _COMPILED_CACHE:
+        hess = _COMPILED_CACHE.get(key)
+    else:
+        hess, seconds = compiled_function(part.hess_lag)
+        _COMPILED_CACHE.put(key, hess)
     return (part if hess is None else dataclasses.replace(part, hess_lag=hess)), seconds
 
 

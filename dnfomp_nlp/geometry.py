@@ -22,12 +22,12 @@ from __future__ import annotations
 import hashlib
 import math
 import weakref
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
 
+from dnfomp_nlp.lru import Lru
 from formulations.se2 import as_poses
 
 #: prepared static maps kept, least recently used first out (a replanning loop reuses one)
@@ -227,7 +227,7 @@ def _lookup(grid: _Grid, x: np.ndarray, y: np.ndarray, nx: int, ny: int):
     return sd, ok
 
 
-_STATIC: OrderedDict[str, _StaticGeometry] = OrderedDict()
+_STATIC = Lru(_STATIC_CACHE_SIZE)  # static key -> _StaticGeometry
 _KEYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -253,14 +253,7 @@ def static_key(scenario) -> str:
 def _static(scenario) -> _StaticGeometry:
     key = static_key(scenario)
     geo = _STATIC.get(key)
-    if geo is None:
-        geo = _StaticGeometry(scenario)
-        _STATIC[key] = geo
-        while len(_STATIC) > _STATIC_CACHE_SIZE:
-            _STATIC.popitem(last=False)
-    else:
-        _STATIC.move_to_end(key)
-    return geo
+    return geo if geo is not None else _STATIC.put(key, _StaticGeometry(scenario))
 
 
 # ----------------------------------------------------------------------------- masks

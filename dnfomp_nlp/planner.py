@@ -179,15 +179,12 @@ class Planner:
         new.poses, new.warm = res.poses, res.warm
         poses = np.array(res.poses if times_ok(res.poses) else guess.poses)  # no trajectory: the guess
         poses[:, 3] += t_new
-        out_timings = timings.as_dict()
-        for kind, seconds in model.one_offs.items():  # a rebuilt NLP of a structure compiled first now
-            out_timings[f"{kind}_one_off"] = seconds
         out = MethodOutput(
             trajectory=Trajectory.from_poses(poses),
             status=res.status,
             iterations=sum(o.record.iterations for o in outcomes),
             objective=res.objective,
-            timings=out_timings,
+            timings={**timings.as_dict(), **model.one_off_timings()},  # a first-time compile
             trace=res.trace,
             rounds=len(outcomes),
             field=model.field,

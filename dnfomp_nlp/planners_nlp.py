@@ -386,9 +386,7 @@ def run_nlp_outer_loop(
         "rounds": [o.record.as_dict() for o in outcomes],
         "solver": solver.name,
     }
-    out_timings = timings.as_dict()
-    for kind, seconds in model.one_offs.items():  # map_field_one_off, compile_one_off
-        out_timings[f"{kind}_one_off"] = seconds
+    out_timings = {**timings.as_dict(), **model.one_off_timings()}
     return MethodOutput(
         trajectory=Trajectory.from_poses(plan_poses),
         status=res.status,

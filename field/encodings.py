@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from field import grid_kernel
+from field import compiled, grid_kernel
 from field.jet import CasadiOps, JetOps, TorchOps, jet_inputs
 
 
@@ -163,9 +163,9 @@ class _FrozenOps(FrozenEncoding):
     n_var: int
 
     def encode(self, x, with_jac):
-        compiled = self._compiled()
-        if compiled is not None:
-            return self._compiled_encode(compiled, x, with_jac)
+        kernels = self._compiled()
+        if kernels is not None:
+            return self._compiled_encode(kernels, x, with_jac)
         if not with_jac:
             return self.formula(NumpyOps(), x, self.params), None, None
         if x.shape[0] <= SX_BATCH_MAX:
@@ -194,22 +194,20 @@ class _FrozenOps(FrozenEncoding):
     def _compiled(self):
         """The features alone and with derivatives as compiled batch functions (``field.compiled``),
         or None where compiled code is off or cannot be built (then the jets and the SX machine serve)."""
-        from field.compiled import batch_function, enabled  # field.cache imports this module
-
-        if not enabled():
+        if not compiled.enabled():
             return None
         if "_sx_compiled" not in self.__dict__:
             fns = self._sx_functions()
-            value, derivs = batch_function(fns["value"]), batch_function(fns["one"])
+            value, derivs = compiled.batch_function(fns["value"]), compiled.batch_function(fns["one"])
             self.__dict__["_sx_compiled"] = None if value is None or derivs is None else (value, derivs)
         return self.__dict__["_sx_compiled"]
 
-    def _compiled_encode(self, compiled, x, with_jac):
+    def _compiled_encode(self, kernels, x, with_jac):
         """:meth:`encode` by the compiled functions: the same expression graph as the SX path, in C."""
         n, d, nz = x.shape[0], self.n_var, self.n_features
         if not with_jac:
-            return compiled[0](x)[0], None, None
-        z, jac, hess = compiled[1](x)
+            return kernels[0](x)[0], None, None
+        z, jac, hess = kernels[1](x)
         # per sample, column-major: jac[f + nz a] (nz x d), hess[(f + nz a) + nz d b] (nz d x d)
         tz = jac.reshape(n, d, nz)
         pieces = hess.reshape(n, d, d, nz).transpose(0, 3, 2, 1)  # (n, nz, d, d): [i, f, a, b]

@@ -12,6 +12,7 @@ numpy where it is not available.
 from __future__ import annotations
 
 import ctypes
+import functools
 
 import numpy as np
 
@@ -85,18 +86,19 @@ int grid_encode(const double *x, long long n, const double *grid, long long ny, 
 }
 """
 
-_LIB: list = []  # [the loaded library or None], filled on first use
+@functools.cache
+def _loaded():
+    """(library, its ``grid_encode``) or (None, None); built once a process (the library held here)."""
+    lib = library("grid_encode", lambda: _SOURCE, source_key(_SOURCE))
+    if lib is None:
+        return None, None
+    fn = lib.grid_encode
+    fn.restype = ctypes.c_int
+    return lib, fn
 
 
 def _function():
-    if not _LIB:
-        lib = library("grid_encode", lambda: _SOURCE, source_key(_SOURCE))
-        fn = None
-        if lib is not None:
-            fn = lib.grid_encode
-            fn.restype = ctypes.c_int
-        _LIB.append((lib, fn))
-    return _LIB[0][1]
+    return _loaded()[1]
 
 
 def available() -> bool:

@@ -27,14 +27,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_replan import ADVANCE, SHIFTS, shifted  # noqa: E402
+from bench_replan import cost, p95, replans_from  # noqa: E402
 
 from dnfomp_nlp.planner import Planner  # noqa: E402
 from dnfomp_nlp.planning import one_off_seconds  # noqa: E402
-from dnfomp_nlp.scenario import problem_from_scenario  # noqa: E402
 from dnfomp_nlp.scenarios import SCENARIOS  # noqa: E402
 from field.compiled import COMPILE_ENV  # noqa: E402
-from formulations.problem import trajectory_cost  # noqa: E402
 
 #: name -> (compiled kernels allowed, NLP Hessian compiled)
 VARIANTS = {"compiled": (True, True), "kernels": (True, False), "none": (False, False)}
@@ -46,35 +44,21 @@ def _planner(scenario, seed: int, variant: str) -> Planner:
     return Planner(scenario, "ipopt", seed=seed, **{"factored.compile_derivatives": hessian})
 
 
-def _cost(scenario, result) -> float:
-    return trajectory_cost(result.trajectory.poses, problem_from_scenario(scenario, result.trajectory.n))
-
-
 def run_variant(scenario, variant: str) -> dict:
     """One cold plan and its three replans in ``variant``; wall times in s, iterations, verdicts."""
     planner = _planner(scenario, 0, variant)
     cold = planner.plan()
-    state = planner._state
     row = {
         "cold_s": cold.timings["total"] - one_off_seconds(cold.timings),
         "cold_iterations": cold.iterations,
         "cold_status": cold.status,
-        "cost": _cost(scenario, cold),
-        "replans": [],
+        "cost": cost(scenario, cold.trajectory),
+        "replans": [
+            {"s": r.timings["total"], "iterations": r.iterations, "status": r.status}
+            for _, r in replans_from(planner, cold, scenario)
+        ],
     }
-    for kwargs in [
-        *({"moving_obstacles": shifted(scenario.moving_obstacles, d)} for d in SHIFTS),
-        {"t0": ADVANCE},
-    ]:
-        planner.t0, planner.last, planner._state, planner.scenario = 0.0, cold, state, scenario
-        r = planner.replan(**kwargs)
-        row["replans"].append({"s": r.timings["total"], "iterations": r.iterations, "status": r.status})
     return row
-
-
-def _p95(values: list[float]) -> float:
-    v = sorted(values)
-    return v[min(len(v) - 1, round(0.95 * (len(v) - 1)))]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             solved = (cold_ok, sum(q["status"] == "solved" for q in reps))
             diff = max(abs(r["cost"] - ref) / ref for r in mine)
             print(f"| {name} | {variant} | {statistics.median(r['cold_s'] for r in mine):.3f} | "
-                  f"{mine[0]['cold_iterations']} | {statistics.median(ms):.0f} | {_p95(ms):.0f} | "
+                  f"{mine[0]['cold_iterations']} | {statistics.median(ms):.0f} | {p95(ms):.0f} | "
                   f"{sum(q['iterations'] for q in reps) // len(mine)} | {solved[0]}/{len(mine)}, "
                   f"{solved[1]}/{len(reps)} | {diff:.1e} |")
     return 0

@@ -49,15 +49,35 @@ def shifted(obstacles, dt: float) -> tuple[MovingObstacle, ...]:
     )
 
 
-def _cost(scenario, traj) -> float:
+def cost(scenario, traj) -> float:
+    """The plan's ``trajectory_cost`` (the same for every method)."""
     return trajectory_cost(traj.poses, problem_from_scenario(scenario, traj.n))
+
+
+def p95(values) -> float:
+    """The 95th percentile (nearest rank) of ``values``."""
+    v = sorted(values)
+    return v[min(len(v) - 1, round(0.95 * (len(v) - 1)))]
+
+
+def replans_from(planner: Planner, cold, scenario):
+    """The benchmark's replans, each from the cold plan's state: (kind, PlanResult) for the car's
+    schedule shifted by each of SHIFTS and for the start advanced by ADVANCE."""
+    state = planner._state
+    out = []
+    for kind, kwargs in [
+        *(("shift", {"moving_obstacles": shifted(scenario.moving_obstacles, d)}) for d in SHIFTS),
+        ("advance", {"t0": ADVANCE}),
+    ]:
+        planner.t0, planner.last, planner._state, planner.scenario = 0.0, cold, state, scenario
+        out.append((kind, planner.replan(**kwargs)))
+    return out
 
 
 def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam: bool = True) -> dict:
     scenario = SCENARIOS[name]()
     planner = Planner(scenario, method, seed=seed, field_model=field_model)
     cold = planner.plan()
-    state = planner._state
     row = {
         "scenario": name,
         "seed": seed,
@@ -68,37 +88,26 @@ def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam
         "map_field_one_off_s": cold.timings.get("map_field_one_off", 0.0),
         "compile_one_off_s": cold.timings.get("compile_one_off", 0.0),
         "cold_timings": cold.timings,
-        "cold_cost": _cost(scenario, cold.trajectory),
+        "cold_cost": cost(scenario, cold.trajectory),
     }
     if with_adam:
         adam = plan(scenario, "adam", seed=seed, initial=cold.initial)
         row.update(
             adam_status=adam.status,
             adam_total_s=adam.timings["total"],
-            adam_cost=_cost(scenario, adam.trajectory),
+            adam_cost=cost(scenario, adam.trajectory),
         )
-    replans = []
-    for kind, kwargs in [
-        *(("shift", {"moving_obstacles": shifted(scenario.moving_obstacles, d)}) for d in SHIFTS),
-        ("advance", {"t0": ADVANCE}),
-    ]:
-        planner.t0, planner.last, planner._state, planner.scenario = (
-            0.0,
-            cold,
-            state,
-            scenario,
-        )  # from the cold plan
-        r = planner.replan(**kwargs)
-        replans.append(
-            {
-                "kind": kind,
-                "status": r.status,
-                "total_s": r.timings["total"],
-                "iterations": r.iterations,
-                "rounds": r.rounds,
-                "timings": r.timings,
-            }
-        )
+    replans = [
+        {
+            "kind": kind,
+            "status": r.status,
+            "total_s": r.timings["total"],
+            "iterations": r.iterations,
+            "rounds": r.rounds,
+            "timings": r.timings,
+        }
+        for kind, r in replans_from(planner, cold, scenario)
+    ]
     row["replans"] = replans
     return row
 
@@ -113,8 +122,7 @@ def _summary(rows: list[dict]) -> str:
     for name, method in dict.fromkeys((r["scenario"], r.get("method", "ipopt")) for r in rows):
         mine = [r for r in rows if r["scenario"] == name and r.get("method", "ipopt") == method]
         reps = [p for r in mine for p in r["replans"]]
-        ms = sorted(1e3 * p["total_s"] for p in reps)
-        p95 = ms[min(len(ms) - 1, round(0.95 * (len(ms) - 1)))]
+        ms = [1e3 * p["total_s"] for p in reps]
         cold = [r["cold_total_s"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)
@@ -130,7 +138,7 @@ def _summary(rows: list[dict]) -> str:
                     f"{statistics.median(costs):.3f} ")
         lines.append(
             f"| {name} | {method} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} {adam}| "
-            f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95:.0f} |"
+            f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95(ms):.0f} |"
         )
     return "\n".join(lines)
 

@@ -65,19 +65,16 @@ def test_pair_encoding_compiled_equals_jets():
     np.testing.assert_allclose(value, jet.v, rtol=0, atol=1e-12)
 
 
-def test_grid_kernel_equals_numpy_inside_and_clamped():
+def test_grid_kernel_equals_numpy_inside_and_clamped(monkeypatch):
     enc = GridMapEncoding(bounds=(0.0, 0.0, 30.0, 20.0), spacing=1.0, channels=8, seed=4).freeze()
     rng = np.random.default_rng(2)
     # a third of the samples outside the bounds: clamped values, zero spatial derivatives
     x = np.column_stack([rng.uniform(-5, 35, 300), rng.uniform(-5, 25, 300), rng.uniform(-4, 4, 300)])
     assert grid_kernel.available()
     fast = enc.encode(x, True), enc.encode(x, False)[0]
-    saved = list(grid_kernel._LIB)
-    grid_kernel._LIB[:] = [(None, None)]  # the numpy path
-    try:
-        slow = enc.encode(x, True), enc.encode(x, False)[0]
-    finally:
-        grid_kernel._LIB[:] = saved
+    monkeypatch.setenv(compiled.COMPILE_ENV, "0")  # the numpy path
+    assert not grid_kernel.available()
+    slow = enc.encode(x, True), enc.encode(x, False)[0]
     (zf, tf, pf), vf = fast
     (zs, ts, ps), vs = slow
     np.testing.assert_allclose(zf, zs, rtol=0, atol=1e-14)
