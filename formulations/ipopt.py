@@ -35,19 +35,27 @@ class IpoptConfig:
     329 iterations against 360 (1e-6), 349 (1e-5) and 381 (1e-3) over the 7 traffic cases x 3
     replans (car schedule -0.5 s, +0.5 s, start advanced 1 s), all 21 solved with each; worst case
     26 against 40 (faster_behind).
-    acceptable_*: IPOPT's looser stop ("acceptable" status, not "solved"): all of them must hold for
-    acceptable_iter iterations in a row. A ReLU field is piecewise linear, so at a kink the dual
-    infeasibility stalls while the iterate no longer moves; a planner can then stop on a stationary
-    objective (acceptable_obj_change_tol) with the constraints still met to acceptable_constr_viol_tol.
+    tol, acceptable_*: the optimality stop. IPOPT's looser stop ("acceptable" status, not "solved";
+    both count as converged) needs all of acceptable_* for acceptable_iter iterations in a row; the
+    constraints are met to constr_viol_tol = acceptable_constr_viol_tol = 1e-8 either way, so the two
+    stops differ only in how close to stationary the plan is. IPOPT's own defaults (tol 1e-8,
+    acceptable_tol 1e-6 for 15 iterations) spent the last third of a cold solve and a quarter of a
+    replan polishing digits nobody uses: with tol 1e-4 and acceptable_tol 1e-2 for 2 iterations the
+    built-ins, the 7 traffic cases and random_city 0-4 took 520 cold iterations against 608 (15/15
+    solved either way, plan costs within 1e-4 relative, 4 of 15 within 1e-6) and their 30 replans
+    (car schedule -0.5 / +0.5 s, start advanced 1 s) 373 against 501 (30/30 solved, costs within
+    2.4e-6); tol 1e-4 alone took 417, tol 1e-2 alone 405 replan iterations. A ReLU field is piecewise
+    linear, so at a kink the dual infeasibility stalls while the iterate no longer moves; a planner can
+    then stop on a stationary objective (acceptable_obj_change_tol) with the constraints still met.
     record_iterates: keep every iterate (for the per-iteration wall time and the best iterate of a
     failed solve); costs one copy of z per iteration.
     """
 
     max_iter: int = 200
-    tol: float = 1e-8
+    tol: float = 1e-4
     constr_viol_tol: float = 1e-8
-    acceptable_tol: float = 1e-6
-    acceptable_iter: int = 15
+    acceptable_tol: float = 1e-2
+    acceptable_iter: int = 2
     acceptable_constr_viol_tol: float = 1e-8
     acceptable_obj_change_tol: float = 1e20
     linear_solver: str = "mumps"

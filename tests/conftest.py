@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from formulations.ipopt import IpoptConfig
 from formulations.problem import Problem
 
 torch.set_num_threads(1)
@@ -30,6 +31,11 @@ ROAD = Problem(
     bounds=(-5.0, -8.0, 65.0, 8.0),
     n_poses=ROAD_POSES,
 )
+
+
+#: IPOPT's own optimality stop (tol 1e-8, acceptable 1e-6 for 15 iterations), for reference solutions
+#: that other solvers are compared with to 1e-6; the planner's default stops earlier
+TIGHT_IPOPT = IpoptConfig(tol=1e-8, acceptable_tol=1e-6, acceptable_iter=15)
 
 
 def moving_disc(k: int, vy: float = 2.0, x0: float = 30.0, y0: float = -6.0, radius: float = 3.5):

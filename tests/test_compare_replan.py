@@ -436,8 +436,9 @@ def test_when_no_replan_is_safe_the_car_stops_at_its_braking_limit_and_holds_the
     stop_plan = next(plan for t_switch, plan in result.plans if t_switch == pytest.approx(3.6))
     # full braking through the lag (0.25 s): 90 % of the car's limit within 0.6 s
     assert np.min(accel[(t > 3.6) & (t < 4.2)]) < -0.9 * braking_limit(car)
-    # it stands from its stop until the fallback drives a plan again (no creep)
-    resumed = next(r["t"] for r in result.replans if r["t"] > 3.6 and r["decision"] != "kept")
+    # it stands from its stop until the fallback drives a plan again, if one-iteration replans ever give
+    # it a collision-free one, or the drive ends (no creep)
+    resumed = next((r["t"] for r in result.replans if r["t"] > 3.6 and r["decision"] != "kept"), t[-1])
     stopped = int(np.argmax((t > 3.6) & (v == 0.0)))
     standing = (t >= t[stopped]) & (t <= resumed)
     assert np.all(v[standing] == 0.0) and np.ptp(x[standing]) == 0.0

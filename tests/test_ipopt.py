@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import ROAD, ROAD_POSES, moving_disc, straight_start
+from conftest import ROAD, ROAD_POSES, TIGHT_IPOPT, moving_disc, straight_start
 
 from formulations.ipopt import IpoptConfig, solve
 from formulations.nlp import NlpConfig, build_nlp, n_field_points
@@ -28,7 +28,7 @@ def test_converges_feasible(velocity):
     z0 = nlp.pack(straight_start(ROAD))
     assert field_max(nlp, z0) > 0  # the straight start drives through the obstacle
     res = solve(nlp, z0, IpoptConfig())
-    assert res.status is Status.SOLVED, res.message
+    assert res.status.converged, res.message
     r = residuals(res.poses, ROAD)
     assert r.nonholonomic < 1e-6
     assert (r.velocity if velocity == "equality" else r.speed_excess) < 1e-6
@@ -36,7 +36,24 @@ def test_converges_feasible(velocity):
     assert field_max(nlp, res.warm["x"]) <= -1.0 + 1e-6
     np.testing.assert_allclose(res.poses[[0, -1], :3], np.array([ROAD.start, ROAD.goal]), atol=1e-8)
     assert res.iterations == len(res.trace) - 1
-    assert res.trace[-1]["violation"] < 1e-6 and res.trace[-1]["wall_s"] <= res.seconds
+    # the true violation of g's bounds; the trace's is IPOPT's inf_pr, which also counts the gap between
+    # an inequality and its slack (up to 2e-4 here at an "acceptable" stop, with g itself within 1e-12)
+    assert res.extra["violation"] < 1e-8 and res.trace[-1]["wall_s"] <= res.seconds
+
+
+@pytest.mark.parametrize("velocity", ["max_speed", "equality"])
+def test_the_default_stop_is_within_1e_4_of_ipopts_tight_one(velocity):
+    """The planner's looser optimality stop gives the same plan to well under a part in 1e4 of its
+    objective, with the constraints met as tightly, in no more iterations."""
+    config = NlpConfig(velocity=velocity, collision="constraint")
+    nlp = build_nlp(ROAD, Weights(), moving_disc(n_field_points(ROAD, config)), config)
+    z0 = nlp.pack(straight_start(ROAD))
+    tight, loose = solve(nlp, z0, TIGHT_IPOPT), solve(nlp, z0, IpoptConfig())
+    assert tight.status is Status.SOLVED, tight.message
+    assert loose.status.converged and loose.iterations <= tight.iterations
+    assert loose.objective == pytest.approx(tight.objective, rel=1e-4)
+    assert loose.extra["violation"] < 1e-8
+    np.testing.assert_allclose(loose.poses, tight.poses, atol=0.05)
 
 
 def test_wall_is_infeasible_and_returns_the_best_iterate():

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.sparse
-from conftest import ROAD, moving_disc, straight_start
+from conftest import ROAD, TIGHT_IPOPT, moving_disc, straight_start
 
 from formulations import ipopt, sqp_osqp
 from formulations.nlp import NlpConfig, build_nlp, n_field_points
@@ -162,7 +162,7 @@ def test_real_nlp_converges_feasible_like_ipopt(velocity, collision):
     if collision == "constraint":
         assert float(np.max(np.asarray(nlp.g(res.warm["x"])).ravel()[nlp.g_slices["collision"]])) <= -1 + 1e-6
     np.testing.assert_allclose(res.poses[[0, -1], :3], np.array([ROAD.start, ROAD.goal]), atol=1e-8)
-    ref = ipopt.solve(nlp, z0, ipopt.IpoptConfig())
+    ref = ipopt.solve(nlp, z0, TIGHT_IPOPT)
     assert ref.status.converged
     assert res.objective == pytest.approx(ref.objective, rel=1e-6)
 
@@ -178,7 +178,7 @@ def test_real_nlp_warm_start_after_an_obstacle_change():
     assert warm.iterations <= cold.iterations
     assert warm.objective == pytest.approx(cold.objective, rel=1e-6)
     # Warm from IPOPT's own solution and multipliers (the same warm keys).
-    ip = ipopt.solve(moved, moved.pack(straight_start(ROAD)), ipopt.IpoptConfig())
+    ip = ipopt.solve(moved, moved.pack(straight_start(ROAD)), TIGHT_IPOPT)
     from_ipopt = solve(moved, None, warm=ip.warm)
     assert from_ipopt.status is Status.SOLVED and from_ipopt.iterations <= 2
 
