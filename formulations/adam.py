@@ -372,9 +372,13 @@ def _check(
     checks: list,
     best: tuple[float, np.ndarray, int] | None,
 ) -> tuple[float, np.ndarray, int] | None:
-    """Check the current iterate exactly; keep it if collision-free and cheaper than the best so far."""
+    """Check the current iterate exactly; keep it if collision-free and cheaper than the best so far.
+
+    An iterate whose times do not increase (possible between two reparametrisations when the times are
+    optimised) is no trajectory a car can drive, so it counts as not collision-free without asking
+    ``checker`` (whose exact check rejects it with a ValueError)."""
     poses = state.poses()
-    free = bool(checker(poses))
+    free = bool(np.all(np.diff(poses[:, 3]) > 0.0)) and bool(checker(poses))
     cost = trajectory_cost(poses, problem, weights)
     checks.append({"iter": done, "collision_free": free, "cost": cost})
     if free and (best is None or cost < best[0]):
