@@ -37,7 +37,10 @@ Three variants per (scenario, seed, deviation), each driven by the same simulate
   grown backward by S x its speed + 2 m (:func:`grown_for_headway`; capped so that the ego's
   footprint now stays outside it), so the plans keep that time gap behind a car; the loop's first
   plan is a cold one on the announced cars so grown (the other variants drive the plan made without
-  it). Plans are verified against the grown prediction they were made for; the fallbacks above are
+  it). A car off its schedule may also speed up again: its prediction reaches forward by how much
+  farther it gets in one headway at ``--speed-up-accel`` (default 3 m/s^2, the planner's own comfort
+  bound) than predicted (:func:`speed_up_margin`). Plans are verified against the grown prediction
+  they were made for; the fallbacks above are
   checked against the predicted cars at their own size, and every reported collision, clearance
   and time headway (:func:`time_headways`) is against the true cars.
 - ``open_loop``: the first plan, driven unchanged.
@@ -109,6 +112,10 @@ DEFAULT_HEADWAY_S = 1.0
 MAX_HEADWAY_S = 10.0
 #: with a headway on, the gap (m) also kept behind a car that stands (IDM's s0 is 2 m)
 STANDSTILL_M = 2.0
+#: with a headway on, a car off its schedule may speed up at this (m/s^2) instead of doing what it is
+#: observed to do, up to its announced speed: the NLP's own comfort bound (``NlpConfig.accel_limit``),
+#: so the ego assumes of the others what it allows itself (``--speed-up-accel``; 0: off)
+SPEED_UP_ACCEL = 3.0
 #: a grown car's rear stays this far (m) from the ego's current footprint: more than the planner's
 #: 0.3 m safety margin (``loop.safety_margin``), so a replan never starts inside its own prediction
 HEADWAY_CLEAR_M = 0.5
@@ -382,24 +389,66 @@ def predict_obstacle(car: CarTruth, t: float, rule: str, horizon: float) -> Movi
     car has left the route (see the report on ``ScenarioField.retarget``).
     """
     ann = car.announced
-    if rule == "announced" or not bool(ann.exists_at([t])[0]):
+    if not predicted_off_schedule(car, t, rule):
         return ann
     s_obs, v_obs = car.observe(t)
-    s_sched = float(car.route.scheduled([t])[0])
-    v_sched = float(car.route.scheduled_speed([t])[0])
-    if abs(s_obs - s_sched) <= ON_SCHEDULE_M and abs(v_obs - v_sched) <= ON_SCHEDULE_MPS:
-        return ann
     past = np.arange(0.0, t - 1e-9, PREDICTION_DT)
     tau = np.arange(0.0, horizon + PREDICTION_DT / 2, PREDICTION_DT)
-    if rule == "route-ca":
-        hi = max(v_obs, car.route.speed_by_place(s_obs))
-        ahead = s_obs + ahead_ca(v_obs, car.observed_accel(t), hi, tau)
-    else:
-        ahead = s_obs + v_obs * tau
+    ahead = s_obs + _predicted_ahead(car, t, rule, tau)
     s = np.concatenate([np.interp(past, car.t, car.s), np.minimum(ahead, car.route.length)])
     p = car.route.point(s)
     return MovingObstacle(ann.length, ann.width, np.concatenate([past, t + tau]), p[:, 0], p[:, 1], p[:, 2],
                           ann.existence)
+
+
+def predicted_off_schedule(car: CarTruth, t: float, rule: str) -> bool:
+    """Does ``rule`` predict ``car`` at time ``t`` (s) from its observed state rather than by its
+    announced schedule: it is in the world now and not within ON_SCHEDULE_M / ON_SCHEDULE_MPS of the
+    schedule (never with "announced")?"""
+    if rule == "announced" or not bool(car.announced.exists_at([t])[0]):
+        return False
+    s_obs, v_obs = car.observe(t)
+    s_sched = float(car.route.scheduled([t])[0])
+    v_sched = float(car.route.scheduled_speed([t])[0])
+    return not (abs(s_obs - s_sched) <= ON_SCHEDULE_M and abs(v_obs - v_sched) <= ON_SCHEDULE_MPS)
+
+
+def _top_speed(car: CarTruth, s_obs: float, v_obs: float) -> float:
+    """The speed (m/s) a car off its schedule gets back to: its announced speed at its place, or its
+    own if faster."""
+    return max(v_obs, car.route.speed_by_place(s_obs))
+
+
+def _predicted_ahead(car: CarTruth, t: float, rule: str, tau: np.ndarray) -> np.ndarray:
+    """How far (m) ``rule`` predicts a car off its schedule to drive along its route in ``tau`` (K,) s
+    from its observed state at ``t``: at its observed acceleration ("route-ca", the speed held in
+    [0, its top speed]) or at its observed speed ("route-cv")."""
+    s_obs, v_obs = car.observe(t)
+    if rule == "route-ca":
+        return ahead_ca(v_obs, car.observed_accel(t), _top_speed(car, s_obs, v_obs), tau)
+    return v_obs * tau
+
+
+def speed_up_margin(car: CarTruth, t: float, rule: str, window_s: float, accel: float) -> float:
+    """How much farther (m) ``car`` gets in ``window_s`` s from ``t`` (s) if, instead of what ``rule``
+    predicts, it speeds up at ``accel`` (m/s^2) to its top speed (its announced speed at its place, or
+    its own if faster): what a prediction of it must reach forward to cover both for one time
+    headway. 0 for a car predicted by its schedule (on it, not in the world, or ``rule`` "announced"),
+    with ``accel`` or ``window_s`` 0, and when the prediction is already the faster one.
+
+    The case this is for: a car that has slowed and holds a low speed is predicted to keep it; the ego
+    may then plan to cross in front of it, and if it speeds up again the gap in front of it is all the
+    ego has (0.06 m in one drive before this margin)."""
+    if not (math.isfinite(window_s) and window_s >= 0.0):
+        raise ValueError(f"window_s must be a finite number >= 0 s, got {window_s}")
+    if not (math.isfinite(accel) and accel >= 0.0):
+        raise ValueError(f"accel must be a finite number >= 0 m/s^2, got {accel}")
+    if window_s == 0.0 or accel == 0.0 or not predicted_off_schedule(car, t, rule):
+        return 0.0
+    s_obs, v_obs = car.observe(t)
+    tau = np.array([window_s])
+    faster = ahead_ca(v_obs, accel, _top_speed(car, s_obs, v_obs), tau)
+    return max(float(faster[0] - _predicted_ahead(car, t, rule, tau)[0]), 0.0)
 
 
 def recent_speed(obs: MovingObstacle, t: float, window: float) -> float:
@@ -442,8 +491,8 @@ def room_behind(obs: MovingObstacle, t: float, ego: tuple[float, float, float, f
 
 def grown_for_headway(obs: MovingObstacle, t: float, headway_s: float, standstill_m: float = STANDSTILL_M,
                       ego: tuple[float, float, float, float, float] | None = None,
-                      clear_m: float = HEADWAY_CLEAR_M, max_length: float = MAX_GROWN_LENGTH_M
-                      ) -> MovingObstacle:
+                      clear_m: float = HEADWAY_CLEAR_M, max_length: float = MAX_GROWN_LENGTH_M,
+                      ahead_m: float = 0.0) -> MovingObstacle:
     """A prediction ``obs`` (made at time ``t``, s) that also covers the time gap ``headway_s`` (s) behind
     the car: its footprint lengthened backward along its heading by ``headway_s * v + standstill_m``
     (m), its front where it was, at every sample, so a plan that keeps clear of the grown car keeps
@@ -460,22 +509,35 @@ def grown_for_headway(obs: MovingObstacle, t: float, headway_s: float, standstil
     when the ego is already closer than the gap (a cut-in, after an emergency stop) the replan
     starts outside its prediction and the plan is asked not to close in further, rather than to
     leave an obstacle it stands in. The cap is for the pose at ``t`` only.
+
+    ``ahead_m`` (m): also lengthen it forward by this much (:func:`speed_up_margin`: a car off its
+    schedule that may speed up again), capped in the same way where the ego is ahead of it
+    (:func:`room_behind` of the car turned around) and within ``max_length`` after the growth behind.
+    Only with the headway on (``headway_s`` > 0).
     """
     if not (math.isfinite(headway_s) and headway_s >= 0.0):
         raise ValueError(f"headway_s must be a finite number >= 0 s, got {headway_s}")
     if not (math.isfinite(standstill_m) and standstill_m >= 0.0):
         raise ValueError(f"standstill_m must be a finite number >= 0 m, got {standstill_m}")
+    if not (math.isfinite(ahead_m) and ahead_m >= 0.0):
+        raise ValueError(f"ahead_m must be a finite number >= 0 m, got {ahead_m}")
     if headway_s == 0.0:
         return obs
     growth = headway_s * recent_speed(obs, t, headway_s) + standstill_m
     growth = min(growth, max(max_length - obs.length, 0.0))
+    front = min(ahead_m, max(max_length - obs.length - growth, 0.0))
     if ego is not None and bool(obs.exists_at([t])[0]):
         growth = min(growth, max(room_behind(obs, t, ego) - clear_m, 0.0))
-    if growth <= 0.0:
+        if front > 0.0:
+            turned = MovingObstacle(obs.length, obs.width, obs.t, obs.x, obs.y, obs.theta + math.pi,
+                                    obs.existence)
+            front = min(front, max(room_behind(turned, t, ego) - clear_m, 0.0))
+    if growth <= 0.0 and front <= 0.0:
         return obs
     c, s = np.cos(obs.theta), np.sin(obs.theta)
-    return MovingObstacle(obs.length + growth, obs.width, obs.t, obs.x - 0.5 * growth * c,
-                          obs.y - 0.5 * growth * s, obs.theta, obs.existence)
+    shift = 0.5 * (front - growth)  # the centre moves toward the side that grows more
+    return MovingObstacle(obs.length + growth + front, obs.width, obs.t, obs.x + shift * c,
+                          obs.y + shift * s, obs.theta, obs.existence)
 
 
 def headway_world(scenario: Scenario, headway_s: float) -> Scenario:
@@ -571,6 +633,9 @@ class LoopSettings:
     (kept / unsolved / brake) are checked against the predicted cars at their own size (a gap shorter
     than the headway is no reason for the 1 g stop), and the simulator's crash check and every
     reported collision and clearance are against the true cars.
+    speed_up_accel [m/s^2]: with the headway on, a car off its schedule may speed up at this instead of
+    what it is observed to do: its prediction also reaches forward by :func:`speed_up_margin` over one
+    headway (0: off).
     """
 
     rate_hz: float = 10.0
@@ -587,6 +652,7 @@ class LoopSettings:
     check_dt: float = 0.05
     restart_after: int = 3
     headway_s: float = DEFAULT_HEADWAY_S
+    speed_up_accel: float = SPEED_UP_ACCEL
 
     def __post_init__(self) -> None:
         if isinstance(self.restart_after, bool) or not isinstance(self.restart_after, int) \
@@ -598,7 +664,8 @@ class LoopSettings:
             raise ValueError(f"headway_s must be between 0 and {MAX_HEADWAY_S:g} s, got {self.headway_s}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
-        for name in ("prediction_tolerance", "final_s", "goal_tolerance", "heading_tolerance", "extra_time"):
+        for name in ("prediction_tolerance", "final_s", "goal_tolerance", "heading_tolerance", "extra_time",
+                     "speed_up_accel"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")
@@ -760,20 +827,25 @@ class Replanner:
 def _replan_once(rp: Replanner, car, t: float, truths: Sequence[CarTruth], current: Trajectory,
                  driver: PlanFollower, s: LoopSettings) -> tuple[dict[str, Any], Trajectory | None]:
     """One replan at time ``t`` from the car's state; (its record, the plan to drive or None = keep).
-    The planner gets the predictions grown by ``s.headway_s`` (:func:`grown_for_headway`, capped at the
-    car's footprint now); a replan that is not solved falls back on a plan checked against the
-    predictions at the cars' own size."""
+    The planner gets the predictions grown by ``s.headway_s`` behind each car and, for a car off its
+    schedule, by :func:`speed_up_margin` in front (:func:`grown_for_headway`, both capped at the ego's
+    footprint now; the record's ``headway_growth`` is the larger total growth, ``speed_up_margin`` the
+    larger front margin asked for); a replan that is not solved falls back on a plan checked against
+    the predictions at the cars' own size."""
     x, y, th = car.pose
     own = [predict_obstacle(c, t, s.prediction, s.prediction_horizon) for c in truths]
     footprint = (x, y, th, rp.scenario.ego.length, rp.scenario.ego.width)
-    preds = [grown_for_headway(o, t, s.headway_s, ego=footprint) for o in own]
+    ahead = [speed_up_margin(c, t, s.prediction, s.headway_s, s.speed_up_accel) for c in truths]
+    preds = [grown_for_headway(o, t, s.headway_s, ego=footprint, ahead_m=a)
+             for o, a in zip(own, ahead, strict=True)]
     reach = [p.length - o.length for p, o in zip(preds, own, strict=True)]
     shift = prediction_shift(rp.obstacles, preds, current, t, s.prediction_horizon, s.relevance_radius, reach)
     update = shift > s.prediction_tolerance
     start = (x, y, th, max(car.v, 0.0))
     entry: dict[str, Any] = {"t": round(t, 6), "prediction_updated": bool(update),
                              "prediction_shift": shift if math.isfinite(shift) else None,
-                             "headway_growth": max(reach, default=0.0)}
+                             "headway_growth": max(reach, default=0.0),
+                             "speed_up_margin": max(ahead, default=0.0)}
     cpu = time.process_time()
     res = None
     try:
@@ -1054,7 +1126,8 @@ def run_case(announced: Scenario, seed: int, kind: str, s: RunSettings, label: s
             "true_obstacles": [c.obstacle.to_dict() for c in truths if c.deviates]}
     base = {"scenario": label, "seed": seed, "deviation": kind, "vehicle": s.vehicle,
             "method": s.method, "field_model": s.field_model, "prediction": s.loop.prediction,
-            "latency": s.loop.latency, "rate_hz": s.loop.rate_hz, "headway_s": s.loop.headway_s}
+            "latency": s.loop.latency, "rate_hz": s.loop.rate_hz, "headway_s": s.loop.headway_s,
+            "speed_up_accel": s.loop.speed_up_accel}
     out = []
     for variant in s.variants:
         t0 = time.perf_counter()
@@ -1370,6 +1443,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--headway", type=float, default=LoopSettings.headway_s, metavar="S",
                    help="the time gap (s) the closed loop's plans keep behind a car: the predictions are "
                         f"grown backward by S x its speed + {STANDSTILL_M:g} m (0: off; default %(default)s)")
+    p.add_argument("--speed-up-accel", type=float, default=LoopSettings.speed_up_accel, metavar="A",
+                   help="with a headway, a car off its schedule may speed up at A m/s^2 to its announced "
+                        "speed: its prediction also reaches forward by how much farther that takes it in "
+                        "one headway (0: off; default %(default)s, the planner's own comfort bound)")
     p.add_argument("--latency", action="store_true",
                    help="the car drives on with the old plan while the planner thinks (its measured wall "
                         "time) instead of simulated time")
@@ -1418,9 +1495,11 @@ def resolve(args: argparse.Namespace) -> Cli:
         raise ValueError(f"--n-poses must be between 3 and 1000, got {n_poses}")
     if not (math.isfinite(args.headway) and 0.0 <= args.headway <= MAX_HEADWAY_S):
         raise ValueError(f"--headway must be a time gap in [0, {MAX_HEADWAY_S:g}] s, got {args.headway}")
+    if not (math.isfinite(args.speed_up_accel) and args.speed_up_accel >= 0.0):
+        raise ValueError(f"--speed-up-accel must be an acceleration >= 0 m/s^2, got {args.speed_up_accel}")
     loop = LoopSettings(rate_hz=args.rate, latency=args.latency, prediction=args.prediction,
                         prediction_tolerance=args.prediction_tolerance, restart_after=args.restart_after,
-                        headway_s=args.headway)
+                        headway_s=args.headway, speed_up_accel=args.speed_up_accel)
     if args.vehicle == "st":
         from compare.vehicle import commonroad_parameters
 

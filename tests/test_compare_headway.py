@@ -1,4 +1,5 @@
-"""compare.replan's time headway: the grown prediction, its cap, the measure, the CLI flag, a drive."""
+"""compare.replan's time headway: the grown prediction (behind, and ahead of a car that may speed up),
+its caps, the measure, the CLI flags, a drive."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ from compare.replan import (
     LoopSettings,
     grown_for_headway,
     make_truth,
+    predicted_off_schedule,
     recent_speed,
     room_behind,
+    speed_up_margin,
     time_headways,
     true_scenario,
 )
@@ -108,11 +111,88 @@ def test_the_growth_is_capped_so_that_an_ego_already_inside_the_gap_stays_clear_
     assert grown_for_headway(car, t, 1.0, ego=touching) is car
 
 
+# ------------------------------------------------------------------------------ speeding up again
+def slowed_car():
+    """small_crossing's car (6 m/s north) braking at 6 m/s^2 at 2 s to 1.5 m/s, holding that 3 s, then
+    back to 6 m/s at 2 m/s^2; its truth on [0, 30] s."""
+    dev = Deviation("brake", 0, 0.0, brake_time=2.0, low_speed=1.5, hold=3.0)
+    return make_truth(small_crossing(), dev, t_end=30.0)[0]
+
+
+def test_a_car_holding_a_low_speed_may_speed_up_again_so_its_prediction_reaches_half_a_t_squared_ahead():
+    car = slowed_car()
+    assert not predicted_off_schedule(car, 1.0, "route-ca")  # on its schedule: predicted by it
+    assert speed_up_margin(car, 1.0, "route-ca", 1.0, 3.0) == 0.0
+    # holding 1.5 m/s (observed acceleration 0): at 3 m/s^2 it gets 0.5 * 3 * W^2 farther in W s, while
+    # that stays below its announced 6 m/s (1.5 s at 3 m/s^2)
+    for rule in ("route-ca", "route-cv"):
+        assert predicted_off_schedule(car, 4.0, rule)
+        assert speed_up_margin(car, 4.0, rule, 1.0, 3.0) == pytest.approx(1.5, abs=1e-6)
+    assert speed_up_margin(car, 4.0, "route-ca", 0.5, 3.0) == pytest.approx(0.375, abs=1e-6)
+    # W = 2 s: 1.5 s at 3 m/s^2 to 6 m/s (5.625 m), then 0.5 s at 6 m/s, against 3 m at 1.5 m/s
+    assert speed_up_margin(car, 4.0, "route-ca", 2.0, 3.0) == pytest.approx(5.625 + 3.0 - 3.0, abs=1e-6)
+    # braking hard (6 m/s^2 observed at 4.8 m/s): 6.0 m (1.2 m/s to go: 0.4 s, then 0.6 s at 6 m/s)
+    # against 1.8 m braking, the speed held at 0 (4.8 m/s stops in 0.8 s)
+    v, a = car.observe(2.2)[1], car.observed_accel(2.2)
+    assert (v, a) == (pytest.approx(4.8), pytest.approx(-6.0))
+    assert speed_up_margin(car, 2.2, "route-ca", 1.0, 3.0) == pytest.approx(
+        (4.8 * 0.4 + 1.5 * 0.4**2 + 6.0 * 0.6) - 4.8**2 / 12.0, abs=1e-6)
+    # speeding up at 2 m/s^2 already: only what 3 m/s^2 adds; with the constant-speed rule, all of it
+    assert 0.0 < speed_up_margin(car, 6.5, "route-ca", 1.0, 3.0) < 0.51
+    assert speed_up_margin(car, 6.5, "route-cv", 1.0, 3.0) > 1.4
+    # off: no acceleration, no window, or a rule that never leaves the schedule
+    assert speed_up_margin(car, 4.0, "route-ca", 1.0, 0.0) == 0.0
+    assert speed_up_margin(car, 4.0, "route-ca", 0.0, 3.0) == 0.0
+    assert speed_up_margin(car, 4.0, "announced", 1.0, 3.0) == 0.0
+    for bad in ({"window_s": -1.0}, {"window_s": math.nan}, {"accel": -3.0}, {"accel": math.inf}):
+        args = {"window_s": 1.0, "accel": 3.0, **bad}
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            speed_up_margin(car, 4.0, "route-ca", **args)
+
+
+@pytest.mark.parametrize("heading", [0.0, 2.3])
+def test_ahead_m_moves_the_front_forward_and_the_rear_back_by_their_own_growths(heading):
+    car = east_car(8.0, heading)
+    grown = grown_for_headway(car, 3.0, headway_s=1.0, ahead_m=1.5)
+    back_m = 1.0 * 8.0 + STANDSTILL_M
+    assert grown.length == pytest.approx(car.length + back_m + 1.5)
+    u = np.array([math.cos(heading), math.sin(heading)])
+    for t in (0.0, 3.0, 7.7):
+        (front, rear), (g_front, g_rear) = ends(car, t), ends(grown, t)
+        np.testing.assert_allclose(g_front, front + 1.5 * u, atol=1e-9)
+        np.testing.assert_allclose(g_rear, rear - back_m * u, atol=1e-9)
+    assert grown_for_headway(car, 3.0, headway_s=0.0, ahead_m=1.5) is car  # only with the headway on
+    # within the pair field's range after the growth behind
+    long = grown_for_headway(car, 3.0, headway_s=1.0, ahead_m=50.0, max_length=20.0)
+    assert long.length == pytest.approx(20.0)
+    with pytest.raises(ValueError, match="ahead_m"):
+        grown_for_headway(car, 3.0, headway_s=1.0, ahead_m=-1.0)
+
+
+def test_the_growth_ahead_is_capped_so_that_an_ego_just_in_front_stays_clear():
+    road = small_crossing()
+    car = timed_obstacle(np.array([[0.0, 7.0], [300.0, 7.0]]), speed=8.0, s_ref=50.0, t_ref=0.0)
+    t = 2.0
+    front, _ = ends(car, t)
+    ego_l, ego_w = road.ego.length, road.ego.width
+    ego = (front[0] + 1.0 + 0.5 * ego_l, 7.2, 0.0, ego_l, ego_w)  # its rear 1 m in front of the car
+    grown = grown_for_headway(car, t, 1.0, ego=ego, ahead_m=3.0)
+    g_front, _ = ends(grown, t)
+    assert g_front[0] - front[0] == pytest.approx(1.0 - HEADWAY_CLEAR_M)
+    poses = np.array([[ego[0], ego[1], ego[2], t]])
+    assert not collision_mask(road.with_moving_obstacles([grown]), poses)[0]
+    assert collision_mask(road.with_moving_obstacles([grown_for_headway(car, t, 1.0, ahead_m=3.0)]), poses)[0]
+    # the cap behind is unchanged by it
+    assert grown.length - car.length == pytest.approx(8.0 + STANDSTILL_M + 1.0 - HEADWAY_CLEAR_M)
+
+
 def test_bad_headway_values_raise_naming_the_argument():
     with pytest.raises(ValueError, match="headway_s"):
         grown_for_headway(east_car(), 0.0, -1.0)
     with pytest.raises(ValueError, match="headway_s"):
         LoopSettings(headway_s=math.nan)
+    with pytest.raises(ValueError, match="speed_up_accel"):
+        LoopSettings(speed_up_accel=-2.0)
 
 
 def test_the_time_headway_is_the_gap_from_the_front_to_the_rear_of_the_car_ahead_over_the_speed():
@@ -132,13 +212,14 @@ def test_the_time_headway_is_the_gap_from_the_front_to_the_rear_of_the_car_ahead
 
 
 # ---------------------------------------------------------------------------------------- CLI
-@pytest.mark.parametrize("value", ["-0.5", "nan", "11"])
-def test_a_bad_headway_flag_is_one_line_and_exit_2(value, capsys):
+@pytest.mark.parametrize("flag,value", [("--headway", "-0.5"), ("--headway", "nan"), ("--headway", "11"),
+                                        ("--speed-up-accel", "-1"), ("--speed-up-accel", "inf")])
+def test_a_bad_headway_flag_is_one_line_and_exit_2(flag, value, capsys):
     with pytest.raises(SystemExit) as info:
-        replan_main(["--scenario", "crossing", f"--headway={value}"])
+        replan_main(["--scenario", "crossing", f"{flag}={value}"])
     assert info.value.code == 2
     err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "--headway" in err
+    assert len(err.strip().splitlines()) == 1 and flag in err
 
 
 # ---------------------------------------------------------------------------------------- the loop
