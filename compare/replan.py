@@ -1231,6 +1231,7 @@ def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     from compare.figures import draw_map
     from dnfomp_nlp.geometry import clearances, rectangle_corners
@@ -1323,8 +1324,13 @@ def plot_case_figure(announced: Scenario, cases: Sequence[dict[str, Any]], recs:
             upd = np.array([x["wall_s"] * 1e3 for x in closed if x.get("wall_s") is not None
                             and x.get("prediction_updated")])
             ax.hist([ok, upd], bins=bins, stacked=True, color=["#1f77b4", "#9467bd"],
-                    label=["same prediction", "new prediction (field refined)"])
+                    label=["same prediction", "new prediction"])
             ax.set_xscale("log")
+            # plain millisecond labels at 1-2-5 steps: over less than a decade matplotlib's default
+            # labels every minor tick in scientific notation, and they overlap
+            ax.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(NullFormatter())
             ax.axvline(100.0, color="red", ls="--", lw=1.2, label="100 ms (10 Hz)")
             ax.axvline(float(np.median(walls)), color="black", lw=1.0,
                        label=f"median {np.median(walls):.0f} ms, p95 {np.percentile(walls, 95):.0f} ms")
