@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+from dnfomp_nlp.lru import Lru
+
 __all__ = ["FieldConfig", "config_to_dict", "leaf_paths", "override", "resolves"]
 
 
@@ -53,8 +55,23 @@ def leaf_paths(cfg: Any, prefix: str = "") -> list[str]:
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
-    """The whole tree as JSON-ready nested dicts (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg), default=_jsonable))
+    """The whole tree as JSON-ready nested dicts (tuples become lists); a new dict every call."""
+    try:
+        text = _CONFIG_JSON.get(cfg)
+    except TypeError:  # an unhashable tree (a list somewhere): no memo
+        return json.loads(_config_json(cfg))
+    if text is None:
+        text = _CONFIG_JSON.put(cfg, _config_json(cfg))
+    return json.loads(text)
+
+
+def _config_json(cfg: Any) -> str:
+    return json.dumps(dataclasses.asdict(cfg), default=_jsonable)
+
+
+#: config tree -> its JSON text: every plan and replan records its config, and walking the tree with
+#: dataclasses.asdict was 1.2 ms of each replan; the trees are frozen, so equal trees give equal text
+_CONFIG_JSON = Lru(32)
 
 
 def _jsonable(v: Any) -> Any:

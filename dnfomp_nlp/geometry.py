@@ -19,10 +19,13 @@ exact separating-axis test in numpy.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 import shapely
@@ -459,14 +462,47 @@ class CollisionReport:
 
     first_collision: None, or a dict with ``index`` (of the dense sample), ``segment`` (index i of
     the trajectory segment [i, i+1] it lies on), ``t``, ``x``, ``y``, ``theta`` and ``what``
-    ("bounds", "static", "drivable" or "moving:<i>"). Clearances in m over all dense samples.
+    ("bounds", "static", "drivable" or "moving:<i>"). Clearances in m over all dense samples:
+    ``min_clearance_static`` and ``min_clearance_moving``, exact, computed when first read (the
+    static one is most of a check's time, up to 30 ms on crossing where the whole route runs near
+    the road's edge, and a replan's verdict does not need it); NaN for a check without them.
+    A pickled report carries its clearances as numbers.
     """
 
     collision_free: bool
     first_collision: dict | None
-    min_clearance_static: float
-    min_clearance_moving: float
     n_checked: int
+    #: (static, moving) clearances in m, or a function computing them once
+    clearances: tuple[float, float] | Callable[[], tuple[float, float]] = dc_field(
+        default=(math.nan, math.nan), repr=False, compare=False
+    )
+
+    def _resolved(self) -> tuple[float, float]:
+        c = self.clearances
+        if callable(c):
+            c = tuple(float(v) for v in c())
+            object.__setattr__(self, "clearances", c)
+        return c
+
+    @property
+    def min_clearance_static(self) -> float:
+        """Smallest distance (m) of the footprint to the static map and the map's edge (0: touching)."""
+        return self._resolved()[0]
+
+    @property
+    def min_clearance_moving(self) -> float:
+        """Smallest distance (m) to an existing moving obstacle (inf: none ever exists)."""
+        return self._resolved()[1]
+
+    def __getstate__(self) -> dict:
+        self._resolved()  # a pickle carries numbers, not the closure over the scenario
+        return dict(self.__dict__)
+
+    def __repr__(self) -> str:
+        return (
+            f"CollisionReport(collision_free={self.collision_free}, first_collision={self.first_collision}, "
+            f"n_checked={self.n_checked})"
+        )
 
 
 def _first_hit(scenario, tr, p: np.ndarray, include_moving: bool) -> dict | None:
@@ -496,24 +532,27 @@ def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float 
                      max_dt: float = 0.05, clearances: bool = True) -> CollisionReport:
     """Check a trajectory's poses and sub-steps at most ``max_ds`` m and ``max_dt`` s apart.
 
-    ``traj`` is a Trajectory or a (N, 4) pose array. clearances: also the smallest clearances (m) to
-    the static map and the moving obstacles; False leaves them NaN (the verdict is the same: the
-    exact static clearance is most of the check's time, 13 of 15 ms on a 60 m plan, and a planner's
-    rounds need only the verdict and the first collision).
+    ``traj`` is a Trajectory or a (N, 4) pose array. clearances: the report also gives the smallest
+    clearances (m) to the static map and the moving obstacles, computed exactly when first read
+    (:class:`CollisionReport`); False: they are NaN. The verdict is the same either way.
     """
     from dnfomp_nlp.trajectory import Trajectory
 
     tr = traj if isinstance(traj, Trajectory) else Trajectory.from_poses(traj)
     p = tr.densified(max_ds=max_ds, max_dt=max_dt).poses
     first = _first_hit(scenario, tr, p, include_moving)
-    static = moving = float("nan")
-    if clearances:
+    lazy = _clearance_closure(scenario, tr, max_ds, max_dt, include_moving) if clearances else None
+    report = CollisionReport(first is None, first, int(p.shape[0]))
+    return report if lazy is None else dataclasses.replace(report, clearances=lazy)
+
+
+def _clearance_closure(scenario, tr, max_ds: float, max_dt: float, include_moving: bool):
+    """The report's clearances, computed when first read; it keeps the (short) trajectory, not its
+    dense samples, which are recomputed then."""
+
+    def compute() -> tuple[float, float]:
+        p = tr.densified(max_ds=max_ds, max_dt=max_dt).poses
         static = _min_static_clearance(_static(scenario), p)
-        moving = float(_moving_distances(scenario, p, include_moving).min())
-    return CollisionReport(
-        collision_free=first is None,
-        first_collision=first,
-        min_clearance_static=static,
-        min_clearance_moving=moving,
-        n_checked=int(p.shape[0]),
-    )
+        return static, float(_moving_distances(scenario, p, include_moving).min())
+
+    return compute

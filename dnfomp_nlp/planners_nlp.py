@@ -266,7 +266,7 @@ def disorder(poses: np.ndarray) -> CollisionReport:
     i = int(np.argmax(np.diff(np.asarray(poses)[:, 3]) <= 0))
     x, y, th, t = (float(v) for v in poses[i + 1])
     first = {"index": i + 1, "segment": i, "t": t, "x": x, "y": y, "theta": th, "what": "time_order"}
-    return CollisionReport(False, first, float("nan"), float("nan"), 0)
+    return CollisionReport(False, first, 0)
 
 
 def solve_round(

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import weakref
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -76,7 +77,18 @@ def _check_keys(name: str, d, required: set[str], optional: frozenset[str] = fro
         raise ValueError(f"{name} is missing keys {sorted(missing)}")
 
 
+#: polygons this module has checked, by id (entries vanish with their arrays): a scenario derived from
+#: another (``with_moving_obstacles``, a grown ego) shares its read-only polygon arrays, and checking
+#: them again was 2-3 ms of every replan (np.allclose and np.roll on 26 small arrays)
+_CHECKED: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+
+
 def _polygon(name: str, pts) -> np.ndarray:
+    """``pts`` checked as a polygon: (M, 2) finite float64, M >= 3 distinct points (a repeated closing
+    point dropped), non-zero area; a read-only array. An array this function returned before is
+    returned as it is."""
+    if isinstance(pts, np.ndarray) and _CHECKED.get(id(pts)) is pts:
+        return pts
     arr = _number_array(name, pts)
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise ValueError(f"{name} must be a list of [x, y] points, got shape {arr.shape}")
@@ -90,6 +102,7 @@ def _polygon(name: str, pts) -> np.ndarray:
     if abs(area2) <= 1e-12:
         raise ValueError(f"{name} has zero area")
     arr.setflags(write=False)
+    _CHECKED[id(arr)] = arr
     return arr
 
 

@@ -1,4 +1,5 @@
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -148,6 +149,26 @@ def test_check_trajectory_finds_planted_collisions():
             full.collision_free, full.first_collision, full.n_checked)
         assert math.isnan(bare.min_clearance_static) and math.isnan(bare.min_clearance_moving)
 
+
+
+def test_clearances_are_computed_when_first_read_and_pickle_as_numbers():
+    """The report's clearances are the exact ones of ``clearances`` (which computes them eagerly),
+    computed once, on first read; a pickled report carries them as numbers, not the closure."""
+    sc = Scenario("box", (0, 0, 100, 100), [[[50, 0], [60, 0], [60, 40], [50, 40]]], None, EgoSpec(),
+                  StartGoalPose(10, 20, 0), StartGoalPose(90, 80, 0), ())
+    car = MovingObstacle(4.9, 1.9, [0.0, 8.0], [30.0, 30.0], [10.0, 90.0], [math.pi / 2] * 2)
+    world = sc.with_moving_obstacles([car])
+    free = Trajectory([20.0, 80.0], [50.0, 50.0], [0.0, 0.0], [0.0, 7.0])
+    rep = check_trajectory(world, free)
+    assert callable(rep.clearances)  # nothing computed yet
+    dense = free.densified(max_ds=0.25, max_dt=0.05).poses
+    static, moving = clearances(world, dense)
+    assert rep.min_clearance_static == pytest.approx(static.min(), abs=1e-9)
+    assert rep.min_clearance_moving == pytest.approx(moving.min(), abs=1e-9)
+    assert rep.clearances == (rep.min_clearance_static, rep.min_clearance_moving)  # resolved once
+    other = check_trajectory(world, free)
+    back = pickle.loads(pickle.dumps(other))
+    assert back.clearances == rep.clearances and back.collision_free and back.n_checked == rep.n_checked
 
 def test_rect_rect_touching_and_rotated():
     sc = Scenario("open", (0, 0, 100, 100), [], None, EgoSpec(), StartGoalPose(10, 10, 0),
