@@ -116,13 +116,15 @@ def _summary(rows: list[dict]) -> str:
     lines = [
         "| scenario | replanner | cold solved | cold total s (median) | one-off s (map field, compile) "
         "| adam solved | adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
-        "| replan ms p95 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| replan ms p95 | replan ms outside the solve (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, method in dict.fromkeys((r["scenario"], r.get("method", "ipopt")) for r in rows):
         mine = [r for r in rows if r["scenario"] == name and r.get("method", "ipopt") == method]
         reps = [p for r in mine for p in r["replans"]]
         ms = [1e3 * p["total_s"] for p in reps]
+        # everything but IPOPT: the warm start, the collision model's new parameters, the checks
+        outside = [1e3 * (p["timings"]["total"] - p["timings"]["solve"]) for p in reps]
         cold = [r["cold_total_s"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)
@@ -138,7 +140,8 @@ def _summary(rows: list[dict]) -> str:
                     f"{statistics.median(costs):.3f} ")
         lines.append(
             f"| {name} | {method} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} {adam}| "
-            f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95(ms):.0f} |"
+            f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95(ms):.0f} | "
+            f"{statistics.median(outside):.1f} |"
         )
     return "\n".join(lines)
 
