@@ -422,7 +422,8 @@ NLP_SOLVERS: dict[str, Callable[[Any], Solver]] = {"ipopt": ipopt_solver}
     "ipopt",
     IpoptPlanConfig,
     "DNFOMP as an NLP: IPOPT (MUMPS, exact Hessian), non-holonomic and speed constraints with IPOPT's "
-    "multipliers, neural-field collision penalty (or constraint), field refined around each solution",
+    "multipliers, neural collision penalty: a cached map field and the shipped pair field at the cars' "
+    "known poses (default), or the paper's per-plan field refined around each solution",
 )
 def run_ipopt(scenario, initial: Trajectory, seed: int, config: IpoptPlanConfig) -> MethodOutput:
     return run_nlp_outer_loop(scenario, initial, seed, config, ipopt_solver(config))
