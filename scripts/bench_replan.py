@@ -12,7 +12,8 @@ For each built-in scenario and seed, in one process (one torch thread):
 - replans, each from the cold plan's state: the moving car's schedule shifted by -0.5 and +0.5 s
   (``replan(moving_obstacles=...)``), and the start advanced 1 s along the plan
   (``replan(t0=1.0)``); each replan's wall time (``timings["total"]``, verification included) and
-  verdict.
+  verdict, and its time outside IPOPT (``total - solve``: the warm start, the collision model's new
+  parameters, the checks; the summary's last column).
 
     python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario]
                                    [--replanners ipopt,sqp_osqp] [--out results/replan_bench.json]
