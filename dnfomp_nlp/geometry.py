@@ -19,7 +19,6 @@ exact separating-axis test in numpy.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import math
 import weakref
@@ -498,12 +497,6 @@ class CollisionReport:
         self._resolved()  # a pickle carries numbers, not the closure over the scenario
         return dict(self.__dict__)
 
-    def __repr__(self) -> str:
-        return (
-            f"CollisionReport(collision_free={self.collision_free}, first_collision={self.first_collision}, "
-            f"n_checked={self.n_checked})"
-        )
-
 
 def _first_hit(scenario, tr, p: np.ndarray, include_moving: bool) -> dict | None:
     """The first of the dense poses ``p`` (K, 4) of trajectory ``tr`` that collides, as a dict (index,
@@ -541,9 +534,10 @@ def check_trajectory(scenario, traj, include_moving: bool = True, max_ds: float 
     tr = traj if isinstance(traj, Trajectory) else Trajectory.from_poses(traj)
     p = tr.densified(max_ds=max_ds, max_dt=max_dt).poses
     first = _first_hit(scenario, tr, p, include_moving)
-    lazy = _clearance_closure(scenario, tr, max_ds, max_dt, include_moving) if clearances else None
-    report = CollisionReport(first is None, first, int(p.shape[0]))
-    return report if lazy is None else dataclasses.replace(report, clearances=lazy)
+    found = (math.nan, math.nan)
+    if clearances:
+        found = _clearance_closure(scenario, tr, max_ds, max_dt, include_moving)
+    return CollisionReport(first is None, first, int(p.shape[0]), found)
 
 
 def _clearance_closure(scenario, tr, max_ds: float, max_dt: float, include_moving: bool):

@@ -125,7 +125,7 @@ def _summary(rows: list[dict]) -> str:
         reps = [p for r in mine for p in r["replans"]]
         ms = [1e3 * p["total_s"] for p in reps]
         # everything but IPOPT: the warm start, the collision model's new parameters, the checks
-        outside = [1e3 * (p["timings"]["total"] - p["timings"]["solve"]) for p in reps]
+        outside = [1e3 * (p["total_s"] - p["timings"]["solve"]) for p in reps]
         cold = [r["cold_total_s"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)

@@ -150,7 +150,6 @@ def test_check_trajectory_finds_planted_collisions():
         assert math.isnan(bare.min_clearance_static) and math.isnan(bare.min_clearance_moving)
 
 
-
 def test_clearances_are_computed_when_first_read_and_pickle_as_numbers():
     """The report's clearances are the exact ones of ``clearances`` (which computes them eagerly),
     computed once, on first read; a pickled report carries them as numbers, not the closure."""
@@ -169,6 +168,7 @@ def test_clearances_are_computed_when_first_read_and_pickle_as_numbers():
     other = check_trajectory(world, free)
     back = pickle.loads(pickle.dumps(other))
     assert back.clearances == rep.clearances and back.collision_free and back.n_checked == rep.n_checked
+
 
 def test_rect_rect_touching_and_rotated():
     sc = Scenario("open", (0, 0, 100, 100), [], None, EgoSpec(), StartGoalPose(10, 10, 0),
