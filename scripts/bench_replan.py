@@ -13,7 +13,12 @@ For each built-in scenario and seed, in one process (one torch thread):
   (``replan(moving_obstacles=...)``), and the start advanced 1 s along the plan
   (``replan(t0=1.0)``); each replan's wall time (``timings["total"]``, verification included) and
   verdict, and its time outside IPOPT (``total - solve``: the warm start, the collision model's new
-  parameters, the checks; the summary's last column).
+  parameters, the checks; the summary's second last column);
+- the seconds each replan spent in the factored field's Python callbacks (value, Jacobian, Hessian
+  blocks: the numpy passes of both networks and the obstacle geometry), clocked by wrapping their
+  ``eval_buffer`` for this benchmark only. The summary's last column is a replan's total without them:
+  what IPOPT, MUMPS, CasADi's own evaluation and the work outside the solve cost, i.e. a lower bound on
+  the replan time with this solver however fast the field were.
 
     python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario]
                                    [--replanners ipopt,sqp_osqp] [--out results/replan_bench.json]
@@ -31,8 +36,10 @@ import argparse
 import json
 import statistics
 import sys
+import time
 from pathlib import Path
 
+import field.factored_export as factored_export
 from dnfomp_nlp.planner import Planner
 from dnfomp_nlp.planning import one_off_seconds, plan
 from dnfomp_nlp.scenario import MovingObstacle, problem_from_scenario
@@ -41,6 +48,41 @@ from formulations.problem import trajectory_cost
 
 SHIFTS = (-0.5, 0.5)  # s, schedule shifts of the moving car
 ADVANCE = 1.0  # s, the start moved along the plan
+
+
+class CallbackClock:
+    """Seconds spent in the factored field's callbacks since the last ``reset`` (benchmark-only: it
+    wraps the callback classes' ``eval_buffer`` once, for the whole process)."""
+
+    seconds = 0.0
+
+    @classmethod
+    def install(cls) -> None:
+        for klass in (
+            factored_export.FactoredFieldFunction,
+            factored_export._Jac,
+            factored_export._Hess,
+            factored_export._WeightedHess,
+        ):
+            if getattr(klass.eval_buffer, "clocked", False):
+                continue
+            klass.eval_buffer = cls._clocked(klass.eval_buffer)
+
+    @classmethod
+    def _clocked(cls, fn):
+        def eval_buffer(self, arg, res):
+            t0 = time.perf_counter()
+            try:
+                return fn(self, arg, res)
+            finally:
+                cls.seconds += time.perf_counter() - t0
+
+        eval_buffer.clocked = True
+        return eval_buffer
+
+    @classmethod
+    def reset(cls) -> None:
+        cls.seconds = 0.0
 
 
 def shifted(obstacles, dt: float) -> tuple[MovingObstacle, ...]:
@@ -63,7 +105,9 @@ def p95(values) -> float:
 
 def replans_from(planner: Planner, cold, scenario):
     """The benchmark's replans, each from the cold plan's state: (kind, PlanResult) for the car's
-    schedule shifted by each of SHIFTS and for the start advanced by ADVANCE."""
+    schedule shifted by each of SHIFTS and for the start advanced by ADVANCE; each result's
+    ``timings["field_callbacks"]`` is the seconds its field callbacks took (0 unless
+    :meth:`CallbackClock.install` was called)."""
     state = planner._state
     out = []
     for kind, kwargs in [
@@ -71,7 +115,10 @@ def replans_from(planner: Planner, cold, scenario):
         ("advance", {"t0": ADVANCE}),
     ]:
         planner.t0, planner.last, planner._state, planner.scenario = 0.0, cold, state, scenario
-        out.append((kind, planner.replan(**kwargs)))
+        CallbackClock.reset()
+        result = planner.replan(**kwargs)
+        result.timings["field_callbacks"] = CallbackClock.seconds
+        out.append((kind, result))
     return out
 
 
@@ -117,8 +164,9 @@ def _summary(rows: list[dict]) -> str:
     lines = [
         "| scenario | replanner | cold solved | cold total s (median) | one-off s (map field, compile) "
         "| adam solved | adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
-        "| replan ms p95 | replan ms outside the solve (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| replan ms p95 | replan ms outside the solve (median) | replan ms without the field callbacks "
+        "(median, p95) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, method in dict.fromkeys((r["scenario"], r.get("method", "ipopt")) for r in rows):
         mine = [r for r in rows if r["scenario"] == name and r.get("method", "ipopt") == method]
@@ -126,6 +174,8 @@ def _summary(rows: list[dict]) -> str:
         ms = [1e3 * p["total_s"] for p in reps]
         # everything but IPOPT: the warm start, the collision model's new parameters, the checks
         outside = [1e3 * (p["total_s"] - p["timings"]["solve"]) for p in reps]
+        # a lower bound for this solver: everything but the field's own numerics
+        floor = [1e3 * (p["total_s"] - p["timings"].get("field_callbacks", 0.0)) for p in reps]
         cold = [r["cold_total_s"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)
@@ -142,7 +192,7 @@ def _summary(rows: list[dict]) -> str:
         lines.append(
             f"| {name} | {method} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} {adam}| "
             f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95(ms):.0f} | "
-            f"{statistics.median(outside):.1f} |"
+            f"{statistics.median(outside):.1f} | {statistics.median(floor):.0f}, {p95(floor):.0f} |"
         )
     return "\n".join(lines)
 
@@ -158,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    CallbackClock.install()
     methods = args.replanners.split(",")
     bad = [m for m in methods if m not in ("ipopt", "sqp_osqp")]
     if bad:
