@@ -59,6 +59,19 @@ class FactoredConfig:
     obstacle_radius: an obstacle gets a slot when it comes within this distance of the initial path.
     obstacle_dt: spacing of the obstacle-clock grid the trajectories are sampled on (CommonRoad's
     0.1 s steps are smoothed over 0.2 s; the built-in cars drive straight lines or gentle arcs).
+    obstacle_track: how the NLP interpolates between those samples
+    (``field.factored_export.TRACKS``): "bspline", the uniform cubic B-spline with the samples as
+    control points (twice differentiable; within h^2 / 6 times the track's second derivative of the
+    samples, 2 cm at 3 m/s^2), or "linear", piecewise linear (a kink at every sample). With the
+    kinks IPOPT cycled between two iterates 3 ms apart in time until its iterations ran out on
+    USA_Peach-4_8's replan after a 1 s advance (600 iterations; 42 with the spline). A cold plan and
+    three replans (car schedules -0.5 / +0.5 s, start advanced 1 s) per case, seed 0, spline against
+    linear: the 10 CommonRoad files 377 / 1622 cold / replan iterations against 405 / 2192 (38/40
+    solved against 37/40; without USA_Peach's advance 1580 against 1592 replan iterations), the
+    built-ins and the traffic cases 263 / 431 against 267 / 440 (40/40 either way; downtown's +0.5 s
+    shift 32 -> 16), random_city 710-714 253 / 488 against 253 / 449 (19/20 either way; 710's +0.5 s
+    shift 54 -> 100). Default for the twice-differentiable NLP IPOPT assumes and the failure it
+    removes; over all the other solves the iterations are the same within 1 %.
     horizon_pad: the grid extends this far past the scenario's horizon (the plan may arrive later).
     gate_sharpness (1/s), gate_depth (logit units): the existence gate's sigmoid and how far below the
     boundary an absent obstacle's logit goes. use_cache: read and write map fields in the user cache
@@ -106,6 +119,7 @@ class FactoredConfig:
     max_obstacles: int = 8
     obstacle_radius: float = 30.0
     obstacle_dt: float = 0.2
+    obstacle_track: str = "bspline"
     horizon_pad: float = 10.0
     gate_sharpness: float = 10.0
     gate_depth: float = 50.0
@@ -124,6 +138,10 @@ class FactoredConfig:
     def __post_init__(self) -> None:
         if self.field_form not in FIELD_FORMS:
             raise ValueError(f"field_form must be one of {FIELD_FORMS}, got {self.field_form!r}")
+        from field.factored_export import TRACKS
+
+        if self.obstacle_track not in TRACKS:
+            raise ValueError(f"obstacle_track must be one of {TRACKS}, got {self.obstacle_track!r}")
         if isinstance(self.max_obstacles, bool) or self.max_obstacles < 1:
             raise ValueError(f"max_obstacles must be a positive integer, got {self.max_obstacles}")
         for name in ("obstacle_radius", "obstacle_dt", "gate_sharpness", "gate_depth"):
@@ -421,7 +439,7 @@ def field_function(
     pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", _HEAD + per_slot * n_slots)
     logits = [map_fn(pts[0:3, :]) + q[0]]
     if n_slots:
-        spline = ca.interpolant("obstacle", "linear", [grid], 3).map(k)
+        spline = _track_function(config.obstacle_track, grid).map(k)
         t = ca.fmin(ca.fmax(pts[3, :], float(grid[0])), float(grid[-1]))
         rel, gates = [], []
         for m in range(n_slots):
@@ -476,8 +494,24 @@ def field_callback(
         pair_cutoff=None if config.pair_cutoff is None else float(config.pair_cutoff),
         pair_band=float(config.pair_band),
         far_logit=float(config.pair_far_logit),
+        track=config.obstacle_track,
     )
     return factored_to_casadi(map_field, pair_field if n_slots else None, layout)
+
+
+def _track_function(kind: str, grid: np.ndarray) -> ca.Function:
+    """``(t, values 3L) -> pose 3 x 1`` of an obstacle track of ``kind`` on ``grid`` (t within the grid):
+    CasADi's linear interpolant, or ``casadi.bspline`` on the samples as control points
+    (``field.factored_export.bspline_track`` computes the same)."""
+    if kind == "linear":
+        return ca.interpolant("obstacle", "linear", [grid], 3)
+    from field.factored_export import bspline_controls, bspline_knots, is_uniform
+
+    if not is_uniform(grid):
+        raise ValueError("obstacle_track 'bspline' needs a uniformly spaced grid")
+    t, values = ca.MX.sym("t"), ca.MX.sym("values", 3 * len(grid))
+    pose = ca.bspline(t, bspline_controls(values), [bspline_knots(grid)], [3], 3, {})
+    return ca.Function("obstacle", [t, values], [pose])
 
 
 def _pair_inputs(ego: ca.MX, obstacle: ca.MX, size: ca.MX, ego_size: tuple[float, float]) -> ca.MX:

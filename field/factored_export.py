@@ -63,7 +63,8 @@ class FactoredLayout:
     centres are more than ``reach + pair_cutoff`` apart (reach: the two half-diagonals, so the
     rectangles are at least pair_cutoff apart), the pair logit is blended over ``pair_band`` m into
     the constant far_logit and beyond that is that constant, so the network is evaluated only near
-    the obstacle. None: the network everywhere.
+    the obstacle. None: the network everywhere. track: how the obstacle poses between the grid's
+    samples are interpolated (:data:`TRACKS`; "bspline" needs a uniform grid).
     """
 
     k: int
@@ -75,6 +76,7 @@ class FactoredLayout:
     pair_cutoff: float | None = None
     pair_band: float = 1.0
     far_logit: float = -8.0
+    track: str = "linear"
 
     def __post_init__(self) -> None:
         if isinstance(self.k, bool) or int(self.k) != self.k or self.k < 1:
@@ -90,6 +92,10 @@ class FactoredLayout:
             raise ValueError("gate_sharpness and gate_depth must be positive")
         if self.pair_cutoff is not None and not (self.pair_cutoff >= 0 and self.pair_band > 0):
             raise ValueError("pair_cutoff must be >= 0 m (or None) and pair_band > 0 m")
+        if self.track not in TRACKS:
+            raise ValueError(f"track must be one of {TRACKS}, got {self.track!r}")
+        if self.n_slots and self.track == "bspline" and not is_uniform(g):
+            raise ValueError("track 'bspline' needs a uniformly spaced grid")
 
     @property
     def n_grid(self) -> int:
@@ -123,6 +129,87 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
         return 1.0 / (1.0 + np.exp(-x))
 
 
+#: how obstacle poses between the grid's samples are interpolated: "linear" (piecewise linear: kinks at
+#: every sample, which an interior point method handles badly, see :func:`bspline_track`) or "bspline"
+TRACKS = ("linear", "bspline")
+
+
+def is_uniform(grid: np.ndarray) -> bool:
+    """Are the grid's times equally spaced (to 1e-9 of the spacing)?"""
+    d = np.diff(np.asarray(grid, dtype=float))
+    return d.size > 0 and bool(np.all(np.abs(d - d[0]) <= 1e-9 * abs(d[0])))
+
+
+def bspline_controls(values):
+    """The control points of :func:`bspline_track`: (M, L, 3) samples -> (M, L + 3, 3), the samples
+    extended linearly by one before and two after (so that a straight track at constant speed stays
+    exactly that up to the grid's ends). numpy arrays, or for one slot a CasADi (3 L) column (pose-major)
+    -> (3 (L + 3)) column."""
+    if isinstance(values, np.ndarray):
+        first, last = values[:, :1], values[:, -1:]
+        step0, step1 = values[:, 1:2] - first, last - values[:, -2:-1]
+        return np.concatenate([first - step0, values, last + step1, last + 2 * step1], axis=1)
+    first, last = values[0:3], values[-3:]
+    step0, step1 = values[3:6] - first, last - values[-6:-3]
+    return ca.vertcat(first - step0, values, last + step1, last + 2 * step1)
+
+
+def bspline_knots(grid: np.ndarray) -> list[float]:
+    """Knots (s) of :func:`bspline_track`'s spline: the grid's spacing h from t_0 - 3 h to t_0 + (L + 3) h
+    (L + 7 knots for L + 3 control points), the form ``casadi.bspline`` takes."""
+    g = np.asarray(grid, dtype=float)
+    h = g[1] - g[0]
+    return [float(v) for v in g[0] + h * (np.arange(g.size + 7) - 3)]
+
+
+def _edge_factor(t: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """d clamp(t) / dt as CasADi's AD of ``fmin(fmax(t, lo), hi)`` has it: 1 inside, 0.5 at an end, 0 out."""
+    return np.where((t > lo) & (t < hi), 1.0, np.where((t == lo) | (t == hi), 0.5, 0.0))
+
+
+def bspline_track(
+    grid: np.ndarray, values: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Obstacle poses at times t on the uniform cubic B-spline whose control points are the grid's
+    samples (:func:`bspline_controls`), with their first and second time derivatives.
+
+    grid (L,) s, uniform; values (M, L, 3); t (k,) s. Returns pose, rate, acceleration, each (M, k, 3).
+    Twice continuously differentiable in t, as IPOPT assumes, where the piecewise-linear track
+    (:func:`obstacle_track`) has a kink at every sample (see ``FactoredConfig.obstacle_track`` for
+    what that changed). The spline approximates the samples
+    rather than passing through them: it is off by at most h^2 / 6 times the track's second
+    derivative (2 cm at h = 0.2 s and 3 m/s^2) and exact where the track is a straight line at
+    constant speed; the plans are still checked against the recorded tracks. Times outside the
+    grid are clamped to it, with derivatives as CasADi's AD of the clamp gives them
+    (:func:`_edge_factor`), so this equals ``casadi.bspline`` on :func:`bspline_knots`.
+    """
+    lo, hi = grid[0], grid[-1]
+    h = grid[1] - grid[0]
+    tc = np.clip(t, lo, hi)
+    j = np.clip(np.floor((tc - lo) / h).astype(np.int64), 0, grid.size - 2)
+    s = (tc - lo) / h - j
+    pad = bspline_controls(values)
+    s2, s3, r = s * s, s * s * s, 1.0 - s
+    weights = (
+        (r * r * r / 6, (3 * s3 - 6 * s2 + 4) / 6, (-3 * s3 + 3 * s2 + 3 * s + 1) / 6, s3 / 6),
+        (-(r * r) / 2, (3 * s2 - 4 * s) / 2, (-3 * s2 + 2 * s + 1) / 2, s2 / 2),
+        (r, 3 * s - 2, 1 - 3 * s, s),
+    )
+    ctrl = [pad[:, j + a, :] for a in range(4)]  # (M, k, 3) each
+    pose, rate, acc = (sum(w[a][None, :, None] * ctrl[a] for a in range(4)) for w in weights)
+    f = _edge_factor(t, lo, hi)[None, :, None]
+    # (at an end CasADi's AD of the clamp scales the second derivative by 0.5 too, not 0.25)
+    return pose, rate * (f / h), acc * (f / (h * h))
+
+
+def track(kind: str, grid: np.ndarray, values: np.ndarray, t: np.ndarray):
+    """Poses, rates and accelerations (None for "linear", whose second derivative is 0) of ``kind``."""
+    if kind == "bspline":
+        return bspline_track(grid, values, t)
+    pose, rate = obstacle_track(grid, values, t)
+    return pose, rate, None
+
+
 def obstacle_track(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Piecewise-linear obstacle poses at times t and their rates d/dt (the second derivative is 0).
 
@@ -137,8 +224,7 @@ def obstacle_track(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> tuple
     v0, v1 = values[:, j, :], values[:, j + 1, :]  # (M, k, 3)
     slope = (v1 - v0) / h[None, :, None]
     pose = v0 + slope * (tc - g0)[None, :, None]
-    factor = np.where((t > lo) & (t < hi), 1.0, np.where((t == lo) | (t == hi), 0.5, 0.0))
-    return pose, slope * factor[None, :, None]
+    return pose, slope * _edge_factor(t, lo, hi)[None, :, None]
 
 
 @dataclass(frozen=True)
@@ -146,8 +232,8 @@ class RelativePose:
     """The ego pose in each slot's obstacle frame, and its derivatives with respect to (x, y, theta, t).
 
     u (M, k, 3): dx, dy (m), dtheta (rad); ju (M, k, 3, 4): du/dv; the second derivatives'
-    nonzeros (M, k): d2dx / dx dt, d2dx / dy dt, d2dx / dt2, d2dy / dx dt, d2dy / dy dt, d2dy / dt2
-    (d2 dtheta = 0; the obstacle pose is linear in t).
+    nonzeros (M, k): d2dx / dx dt, d2dx / dy dt, d2dx / dt2, d2dy / dx dt, d2dy / dy dt, d2dy / dt2,
+    d2dtheta / dt2 (None when the obstacle's pose is linear in t: then it is 0).
     """
 
     u: np.ndarray
@@ -155,8 +241,11 @@ class RelativePose:
     d2: tuple[np.ndarray, ...] | None = None
 
 
-def relative_pose(pts: np.ndarray, pose: np.ndarray, rate: np.ndarray | None = None) -> RelativePose:
-    """pts (k, 4) ego poses; pose, rate (M, k, 3) obstacle poses and d/dt (None: values only)."""
+def relative_pose(
+    pts: np.ndarray, pose: np.ndarray, rate: np.ndarray | None = None, acc: np.ndarray | None = None
+) -> RelativePose:
+    """pts (k, 4) ego poses; pose, rate, acc (M, k, 3) obstacle poses, d/dt (None: values only) and
+    d2/dt2 (None: 0)."""
     ox, oy, oth = pose[..., 0], pose[..., 1], pose[..., 2]
     c, s = np.cos(oth), np.sin(oth)
     rx, ry = pts[None, :, 0] - ox, pts[None, :, 1] - oy
@@ -173,8 +262,13 @@ def relative_pose(pts: np.ndarray, pose: np.ndarray, rate: np.ndarray | None = N
     ju[..., 0, 3] = w * dy - along
     ju[..., 1, 3] = across - w * dx
     ju[..., 2, 3] = -w
-    d2 = (-s * w, c * w, 2 * w * across - w * w * dx, -c * w, -s * w, 2 * w * along - w * w * dy)
-    return RelativePose(u, ju, d2)
+    tt, tt2, tt3 = 2 * w * across - w * w * dx, 2 * w * along - w * w * dy, None
+    if acc is not None:  # the obstacle's own acceleration (ax, ay) and heading acceleration alpha
+        ax, ay, alpha = acc[..., 0], acc[..., 1], acc[..., 2]
+        tt = tt + alpha * dy - (c * ax + s * ay)
+        tt2 = tt2 - alpha * dx + (s * ax - c * ay)
+        tt3 = -alpha
+    return RelativePose(u, ju, (-s * w, c * w, tt, -c * w, -s * w, tt2, tt3))
 
 
 @dataclass(frozen=True)
@@ -275,6 +369,7 @@ class _Point:
     offset: float
     pose: np.ndarray | None  # (M, k, 3)
     rate: np.ndarray | None
+    acc: np.ndarray | None  # (M, k, 3) d2/dt2 of the obstacle poses (None: a linear track)
     gate: Gate | None
     pair_x: np.ndarray | None  # (n, 7) pair-field inputs of the evaluated samples
     live: np.ndarray | None  # (n,) their flat indices into the (M k) slot-major samples
@@ -332,10 +427,10 @@ class FactoredEvaluator:
         lay = self.layout
         map_fwd = forward(self.map_ff, pts[:, :3])
         parts = [map_fwd.value + q[0]]
-        pose = rate = gate = pair_x = pair_fwd = live = blend = None
+        pose = rate = acc = gate = pair_x = pair_fwd = live = blend = None
         if lay.n_slots:
             values, sizes, start, end = self._slots(q)
-            pose, rate = obstacle_track(self.grid, values, pts[:, 3])
+            pose, rate, acc = track(lay.track, self.grid, values, pts[:, 3])
             rel = relative_pose(pts, pose)
             m, k = lay.n_slots, lay.k
             pair_x = np.empty((m, k, 7))
@@ -365,7 +460,7 @@ class FactoredEvaluator:
         value = np.concatenate(parts)
         self._key = key
         self._point = _Point(
-            pts, float(q[0]), pose, rate, gate, pair_x, live, blend, map_fwd, pair_fwd, value
+            pts, float(q[0]), pose, rate, acc, gate, pair_x, live, blend, map_fwd, pair_fwd, value
         )
         self._first = self._blocks = self._pair_fo = self._map_fo = self._rel = None
         self._pair_grad = None
@@ -386,7 +481,7 @@ class FactoredEvaluator:
         self._map_fo = first_order(self.map_ff, pt.pts[:, :3], pt.map_fwd)
         grads[0, :, :3] = self._map_fo.grad
         if lay.n_slots:
-            self._rel = relative_pose(pt.pts, pt.pose, pt.rate)
+            self._rel = relative_pose(pt.pts, pt.pose, pt.rate, pt.acc)
             gp = np.zeros((lay.n_slots * lay.k, 3))
             if pt.live.size:
                 self._pair_fo = first_order(self.pair_ff, pt.pair_x, pt.pair_fwd)
@@ -418,7 +513,7 @@ class FactoredEvaluator:
             gp = self._pair_grad
             ju = self._rel.ju
             hv = np.swapaxes(ju, -1, -2) @ (hp @ ju)  # Ju' Hp Ju (a 3-operand einsum: 10x slower)
-            xt, yt, tt, xt2, yt2, tt2 = self._rel.d2
+            xt, yt, tt, xt2, yt2, tt2, tt3 = self._rel.d2
             g0, g1 = gp[..., 0], gp[..., 1]
             cross_x, cross_y = g0 * xt + g1 * xt2, g0 * yt + g1 * yt2
             hv[..., 0, 3] += cross_x
@@ -426,6 +521,8 @@ class FactoredEvaluator:
             hv[..., 1, 3] += cross_y
             hv[..., 3, 1] += cross_y
             hv[..., 3, 3] += g0 * tt + g1 * tt2 - pt.gate.d2
+            if tt3 is not None:
+                hv[..., 3, 3] += gp[..., 2] * tt3
             out[1:] = hv
         self._blocks = out
         return out

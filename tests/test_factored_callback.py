@@ -15,7 +15,7 @@ import torch
 from dnfomp_nlp import factored
 from dnfomp_nlp.scenario import MovingObstacle
 from field.export import to_casadi
-from field.factored_export import FactoredLayout, existence_gate, obstacle_track
+from field.factored_export import FactoredLayout, bspline_track, existence_gate, obstacle_track
 from field.map_field import MapTrainConfig, build_map_field
 from field.pair import load_pair_field
 from formulations.nlp import NlpConfig, build_nlp, n_field_points
@@ -217,6 +217,39 @@ def test_track_and_gate_match_their_definitions():
     assert np.all(g.value[1] == 0.0)  # always there: never gated
 
 
+def test_bspline_track_is_twice_differentiable_and_close_to_its_samples():
+    """The B-spline track: rate and acceleration are its central differences, both continuous across
+    a knot (the linear track's rate jumps there), a straight track at constant speed is reproduced
+    exactly to the grid's ends, and a curved one stays within h^2 / 6 times its second derivative."""
+    grid = np.arange(0.0, 6.01, 0.2)
+    h = grid[1] - grid[0]
+    curved = np.stack([3.0 * grid + 0.75 * grid**2, np.sin(grid), 0.1 * grid**2], axis=1)[None]  # (1, L, 3)
+    t = np.array([0.37, 1.9, 3.33, 5.5])
+    pose, rate, acc = bspline_track(grid, curved, t)
+    e = 1e-5
+    (pp, rp, _), (pm, rm, _) = bspline_track(grid, curved, t + e), bspline_track(grid, curved, t - e)
+    np.testing.assert_allclose(rate, (pp - pm) / (2 * e), atol=1e-6)
+    np.testing.assert_allclose(acc, (rp - rm) / (2 * e), atol=1e-5)
+    knot = np.array([grid[10] - 1e-9, grid[10] + 1e-9])
+    _, r_knot, a_knot = bspline_track(grid, curved, knot)
+    np.testing.assert_allclose(r_knot[0, 0], r_knot[0, 1], atol=1e-6)
+    np.testing.assert_allclose(a_knot[0, 0], a_knot[0, 1], atol=1e-6)
+    _, r_lin = obstacle_track(grid, curved, knot)
+    assert abs(r_lin[0, 0, 0] - r_lin[0, 1, 0]) > 0.2  # the kink the spline removes (1.5 * 0.2 m/s)
+    ts = np.linspace(grid[0], grid[-1], 301)  # the ends included (where the rate is halved, see above)
+
+    def line(t):
+        return np.stack([2.0 + 5.0 * t, -1.0 + 0.5 * t, 0.3 + 0.0 * t], axis=1)
+
+    p_s, r_s, a_s = bspline_track(grid, line(grid)[None], ts)
+    np.testing.assert_allclose(p_s[0], line(ts), atol=1e-12)
+    np.testing.assert_allclose(r_s[0, 1:-1], np.broadcast_to([5.0, 0.5, 0.0], (299, 3)), atol=1e-10)
+    np.testing.assert_allclose(a_s[0], 0.0, atol=1e-9)
+    p_c, _, _ = bspline_track(grid, curved, grid[1:-1])
+    bound = h * h / 6 * np.array([1.5, 1.0, 0.2])  # max |second derivative| of each column
+    assert np.all(np.abs(p_c[0] - curved[0, 1:-1]) <= bound + 1e-12)
+
+
 def test_layout_rejects_bad_shapes():
     with pytest.raises(ValueError, match="k must"):
         FactoredLayout(0, 1, tuple(GRID), EGO, 10.0, 50.0)
@@ -224,6 +257,10 @@ def test_layout_rejects_bad_shapes():
         FactoredLayout(5, 1, (0.0,), EGO, 10.0, 50.0)
     with pytest.raises(ValueError, match="field_form"):
         factored.FactoredConfig(field_form="sx")
+    with pytest.raises(ValueError, match="obstacle_track"):
+        factored.FactoredConfig(obstacle_track="cubic")
+    with pytest.raises(ValueError, match="uniformly"):
+        FactoredLayout(5, 1, (0.0, 0.2, 0.5), EGO, 10.0, 50.0, track="bspline")
 
 
 PROBLEM = Problem(start=(0.0, 0.0, 0.0), goal=(40.0, 5.0, 0.3), desired_speed=40 / 3.6, max_curvature=0.2,
