@@ -70,8 +70,9 @@ class FactoredConfig:
     solved against 37/40; without USA_Peach's advance 1580 against 1592 replan iterations), the
     built-ins and the traffic cases 263 / 431 against 267 / 440 (40/40 either way; downtown's +0.5 s
     shift 32 -> 16), random_city 710-714 253 / 488 against 253 / 449 (19/20 either way; 710's +0.5 s
-    shift 54 -> 100). Default for the twice-differentiable NLP IPOPT assumes and the failure it
-    removes; over all the other solves the iterations are the same within 1 %.
+    shift 54 -> 100). The default: IPOPT assumes a twice-differentiable NLP, the spline removes that
+    failure, the other replans took as many iterations within 1 % (2499 against 2481) and the cold
+    plans 3 % fewer (893 against 925).
     horizon_pad: the grid extends this far past the scenario's horizon (the plan may arrive later).
     gate_sharpness (1/s), gate_depth (logit units): the existence gate's sigmoid and how far below the
     boundary an absent obstacle's logit goes. use_cache: read and write map fields in the user cache

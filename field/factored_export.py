@@ -176,10 +176,10 @@ def bspline_track(
     grid (L,) s, uniform; values (M, L, 3); t (k,) s. Returns pose, rate, acceleration, each (M, k, 3).
     Twice continuously differentiable in t, as IPOPT assumes, where the piecewise-linear track
     (:func:`obstacle_track`) has a kink at every sample (see ``FactoredConfig.obstacle_track`` for
-    what that changed). The spline approximates the samples
-    rather than passing through them: it is off by at most h^2 / 6 times the track's second
-    derivative (2 cm at h = 0.2 s and 3 m/s^2) and exact where the track is a straight line at
-    constant speed; the plans are still checked against the recorded tracks. Times outside the
+    what that changed). The spline approximates the samples rather than passing through them: it
+    is off by at most h^2 / 6 times the track's second derivative (2 cm at h = 0.2 s and 3 m/s^2)
+    and exact where the track is a straight line at constant speed; the plans are still checked
+    against the recorded tracks. Times outside the
     grid are clamped to it, with derivatives as CasADi's AD of the clamp gives them
     (:func:`_edge_factor`), so this equals ``casadi.bspline`` on :func:`bspline_knots`.
     """
