@@ -142,7 +142,7 @@ class FactoredConfig:
         from field.factored_export import TRACKS
 
         if self.obstacle_track not in TRACKS:
-            raise ValueError(f"obstacle_track must be one of {TRACKS}, got {self.obstacle_track!r}")
+            raise ValueError(f"obstacle_track must be one of {tuple(TRACKS)}, got {self.obstacle_track!r}")
         if isinstance(self.max_obstacles, bool) or self.max_obstacles < 1:
             raise ValueError(f"max_obstacles must be a positive integer, got {self.max_obstacles}")
         for name in ("obstacle_radius", "obstacle_dt", "gate_sharpness", "gate_depth"):
@@ -440,7 +440,7 @@ def field_function(
     pts, q = ca.MX.sym("P", 4, k), ca.MX.sym("q", _HEAD + per_slot * n_slots)
     logits = [map_fn(pts[0:3, :]) + q[0]]
     if n_slots:
-        spline = _track_function(config.obstacle_track, grid).map(k)
+        spline = _TRACK_FUNCTIONS[config.obstacle_track](grid).map(k)
         t = ca.fmin(ca.fmax(pts[3, :], float(grid[0])), float(grid[-1]))
         rel, gates = [], []
         for m in range(n_slots):
@@ -500,12 +500,11 @@ def field_callback(
     return factored_to_casadi(map_field, pair_field if n_slots else None, layout)
 
 
-def _track_function(kind: str, grid: np.ndarray) -> ca.Function:
-    """``(t, values 3L) -> pose 3 x 1`` of an obstacle track of ``kind`` on ``grid`` (t within the grid):
-    CasADi's linear interpolant, or ``casadi.bspline`` on the samples as control points
-    (``field.factored_export.bspline_track`` computes the same)."""
-    if kind == "linear":
-        return ca.interpolant("obstacle", "linear", [grid], 3)
+def _linear_track_function(grid: np.ndarray) -> ca.Function:
+    return ca.interpolant("obstacle", "linear", [grid], 3)
+
+
+def _bspline_track_function(grid: np.ndarray) -> ca.Function:
     from field.factored_export import bspline_controls, bspline_knots, is_uniform
 
     if not is_uniform(grid):
@@ -513,6 +512,12 @@ def _track_function(kind: str, grid: np.ndarray) -> ca.Function:
     t, values = ca.MX.sym("t"), ca.MX.sym("values", 3 * len(grid))
     pose = ca.bspline(t, bspline_controls(values), [bspline_knots(grid)], [3], 3, {})
     return ca.Function("obstacle", [t, values], [pose])
+
+
+#: ``FactoredConfig.obstacle_track`` -> grid -> ``(t, values 3L) -> pose 3 x 1`` for t within the grid:
+#: CasADi's linear interpolant, or ``casadi.bspline`` on the samples as control points (the MX form's
+#: counterparts of ``field.factored_export.TRACKS``, equal to them in values and derivatives)
+_TRACK_FUNCTIONS = {"linear": _linear_track_function, "bspline": _bspline_track_function}
 
 
 def _pair_inputs(ego: ca.MX, obstacle: ca.MX, size: ca.MX, ego_size: tuple[float, float]) -> ca.MX:

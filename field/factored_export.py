@@ -93,7 +93,7 @@ class FactoredLayout:
         if self.pair_cutoff is not None and not (self.pair_cutoff >= 0 and self.pair_band > 0):
             raise ValueError("pair_cutoff must be >= 0 m (or None) and pair_band > 0 m")
         if self.track not in TRACKS:
-            raise ValueError(f"track must be one of {TRACKS}, got {self.track!r}")
+            raise ValueError(f"track must be one of {tuple(TRACKS)}, got {self.track!r}")
         if self.n_slots and self.track == "bspline" and not is_uniform(g):
             raise ValueError("track 'bspline' needs a uniformly spaced grid")
 
@@ -127,11 +127,6 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     """1 / (1 + exp(-x)), as the MX graph writes it (exp may overflow to inf: the value is then 0)."""
     with np.errstate(over="ignore"):
         return 1.0 / (1.0 + np.exp(-x))
-
-
-#: how obstacle poses between the grid's samples are interpolated: "linear" (piecewise linear: kinks at
-#: every sample, which an interior point method handles badly, see :func:`bspline_track`) or "bspline"
-TRACKS = ("linear", "bspline")
 
 
 def is_uniform(grid: np.ndarray) -> bool:
@@ -202,14 +197,6 @@ def bspline_track(
     return pose, rate * (f / h), acc * (f / (h * h))
 
 
-def track(kind: str, grid: np.ndarray, values: np.ndarray, t: np.ndarray):
-    """Poses, rates and accelerations (None for "linear", whose second derivative is 0) of ``kind``."""
-    if kind == "bspline":
-        return bspline_track(grid, values, t)
-    pose, rate = obstacle_track(grid, values, t)
-    return pose, rate, None
-
-
 def obstacle_track(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Piecewise-linear obstacle poses at times t and their rates d/dt (the second derivative is 0).
 
@@ -225,6 +212,17 @@ def obstacle_track(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> tuple
     slope = (v1 - v0) / h[None, :, None]
     pose = v0 + slope * (tc - g0)[None, :, None]
     return pose, slope * _edge_factor(t, lo, hi)[None, :, None]
+
+
+def _linear_track(grid: np.ndarray, values: np.ndarray, t: np.ndarray):
+    pose, rate = obstacle_track(grid, values, t)
+    return pose, rate, None  # no acceleration: the second derivative is 0 between the samples
+
+
+#: how obstacle poses between the grid's samples are interpolated, name -> (grid, values, t) -> (pose,
+#: rate, acceleration or None), each (M, k, 3): "linear" (:func:`obstacle_track`, a kink at every
+#: sample) or "bspline" (:func:`bspline_track`, twice differentiable)
+TRACKS = {"linear": _linear_track, "bspline": bspline_track}
 
 
 @dataclass(frozen=True)
@@ -430,7 +428,7 @@ class FactoredEvaluator:
         pose = rate = acc = gate = pair_x = pair_fwd = live = blend = None
         if lay.n_slots:
             values, sizes, start, end = self._slots(q)
-            pose, rate, acc = track(lay.track, self.grid, values, pts[:, 3])
+            pose, rate, acc = TRACKS[lay.track](self.grid, values, pts[:, 3])
             rel = relative_pose(pts, pose)
             m, k = lay.n_slots, lay.k
             pair_x = np.empty((m, k, 7))
