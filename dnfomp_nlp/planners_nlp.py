@@ -17,6 +17,7 @@ config adds ``solver``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -170,6 +171,9 @@ class RoundRecord:
     status: str
     iterations: int
     solve_s: float
+    #: of solve_s, the seconds in the NLP's function evaluations by the solver's own clocks (IPOPT's
+    #: through CasADi); NaN for a solver that does not clock them
+    evaluation_s: float
     collision_free: bool
     field_accuracy: float
     cost: float
@@ -305,6 +309,7 @@ def solve_round(
         status=res.status.value,
         iterations=res.iterations,
         solve_s=res.seconds,
+        evaluation_s=float(res.extra.get("evaluation_s", math.nan)),
         collision_free=report.collision_free,
         field_accuracy=accuracy,
         cost=trajectory_cost(res.poses, state.problem),

@@ -192,6 +192,18 @@ def _trace(stats: dict, rec: _Recorder | None) -> list[dict[str, float]]:
     return trace
 
 
+#: CasADi's clocks of the NLP's function evaluations inside an IPOPT solve (``solver.stats()`` keys)
+EVALUATION_CLOCKS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+
+
+def evaluation_seconds(stats: dict) -> float:
+    """Wall seconds of a solve inside the NLP's function evaluations (objective, constraints and their
+    derivatives, the field's callbacks among them), from CasADi's own clocks in ``stats``; the rest
+    of the solve is IPOPT itself (MUMPS's factorisations and solves, the line search, the barrier
+    updates) and the iteration callback."""
+    return float(sum(stats.get(f"t_wall_{k}", 0.0) for k in EVALUATION_CLOCKS))
+
+
 def _best_iterate(nlp: Nlp, final: np.ndarray, rec: _Recorder | None) -> np.ndarray:
     """For a failed solve: the recorded iterate with the smallest constraint violation."""
     candidates = [final] + (rec.points if rec is not None else [])
@@ -247,8 +259,9 @@ def solve(
             "violation": nlp.violation(z),
             "warm_started": use_warm,
             "t_wall_total": float(stats.get("t_wall_total", seconds)),
+            "evaluation_s": evaluation_seconds(stats),
         },
     )
 
 
-__all__ = ["IpoptConfig", "Status", "ipopt_options", "prepare", "solve"]
+__all__ = ["IpoptConfig", "Status", "evaluation_seconds", "ipopt_options", "prepare", "solve"]

@@ -13,12 +13,16 @@ For each built-in scenario and seed, in one process (one torch thread):
   (``replan(moving_obstacles=...)``), and the start advanced 1 s along the plan
   (``replan(t0=1.0)``); each replan's wall time (``timings["total"]``, verification included) and
   verdict, and its time outside IPOPT (``total - solve``: the warm start, the collision model's new
-  parameters, the checks; the summary's second last column);
+  parameters, the checks; the summary's "outside the solve" column);
 - the seconds each replan spent in the factored field's Python callbacks (value, Jacobian, Hessian
   blocks: the numpy passes of both networks and the obstacle geometry), clocked by wrapping their
-  ``eval_buffer`` for this benchmark only. The summary's last column is a replan's total without them:
-  what IPOPT, MUMPS, CasADi's own evaluation and the work outside the solve cost, i.e. a lower bound on
-  the replan time with this solver however fast the field were.
+  ``eval_buffer`` for this benchmark only. The summary's "without the field callbacks" column is a
+  replan's total without them: what IPOPT, MUMPS, CasADi's own evaluation and the work outside the
+  solve cost, i.e. a lower bound on the replan time with this solver however fast the field were;
+- an IPOPT iteration's cost, split by CasADi's own clocks into the NLP's function evaluations
+  (objective, constraints, their derivatives; the field's callbacks among them) and IPOPT itself
+  (MUMPS's factorisations and solves, the line search, the barrier updates): the summary's last
+  column, milliseconds per iteration, medians over the replans.
 
     python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario]
                                    [--replanners ipopt,sqp_osqp] [--out results/replan_bench.json]
@@ -153,6 +157,8 @@ def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam
             "iterations": r.iterations,
             "rounds": r.rounds,
             "timings": r.timings,
+            # the solve's seconds in the NLP's function evaluations, by CasADi's clocks, over its rounds
+            "evaluation_s": sum(rec["evaluation_s"] for rec in r.extra["rounds"]),
         }
         for kind, r in replans_from(planner, cold, scenario)
     ]
@@ -165,8 +171,8 @@ def _summary(rows: list[dict]) -> str:
         "| scenario | replanner | cold solved | cold total s (median) | one-off s (map field, compile) "
         "| adam solved | adam s | adam / cold time | cold / adam cost | replans verified | replan ms median "
         "| replan ms p95 | replan ms outside the solve (median) | replan ms without the field callbacks "
-        "(median, p95) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "(median, p95) | replan ms an iteration: evaluations, IPOPT and its interface (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, method in dict.fromkeys((r["scenario"], r.get("method", "ipopt")) for r in rows):
         mine = [r for r in rows if r["scenario"] == name and r.get("method", "ipopt") == method]
@@ -176,6 +182,10 @@ def _summary(rows: list[dict]) -> str:
         outside = [1e3 * (p["total_s"] - p["timings"]["solve"]) for p in reps]
         # a lower bound for this solver: everything but the field's own numerics
         floor = [1e3 * (p["total_s"] - p["timings"].get("field_callbacks", 0.0)) for p in reps]
+        # an iteration's cost: the NLP's function evaluations (the field's callbacks among them), and
+        # IPOPT itself (MUMPS, the line search, the barrier updates)
+        per_eval = [1e3 * p["evaluation_s"] / max(p["iterations"], 1) for p in reps]
+        per_own = [1e3 * (p["timings"]["solve"] - p["evaluation_s"]) / max(p["iterations"], 1) for p in reps]
         cold = [r["cold_total_s"] for r in mine]
         n = len(mine)
         cold_ok = sum(r["cold_status"] == "solved" for r in mine)
@@ -187,12 +197,15 @@ def _summary(rows: list[dict]) -> str:
             costs = [r["cold_cost"] / r["adam_cost"] for r in mine]
             adam_ok = sum(r["adam_status"] == "solved" for r in mine)
             adam_s = statistics.median(r["adam_total_s"] for r in mine)
-            adam = (f"| {adam_ok}/{n} | {adam_s:.2f} | {statistics.median(ratios):.1f}x | "
-                    f"{statistics.median(costs):.3f} ")
+            adam = (
+                f"| {adam_ok}/{n} | {adam_s:.2f} | {statistics.median(ratios):.1f}x | "
+                f"{statistics.median(costs):.3f} "
+            )
         lines.append(
             f"| {name} | {method} | {cold_ok}/{n} | {statistics.median(cold):.2f} | {one_off:.0f} {adam}| "
             f"{rep_ok}/{len(reps)} | {statistics.median(ms):.0f} | {p95(ms):.0f} | "
-            f"{statistics.median(outside):.1f} | {statistics.median(floor):.0f}, {p95(floor):.0f} |"
+            f"{statistics.median(outside):.1f} | {statistics.median(floor):.0f}, {p95(floor):.0f} | "
+            f"{statistics.median(per_eval):.1f}, {statistics.median(per_own):.1f} |"
         )
     return "\n".join(lines)
 

@@ -39,6 +39,8 @@ def test_converges_feasible(velocity):
     # the true violation of g's bounds; the trace's is IPOPT's inf_pr, which also counts the gap between
     # an inequality and its slack (up to 2e-4 here at an "acceptable" stop, with g itself within 1e-12)
     assert res.extra["violation"] < 1e-8 and res.trace[-1]["wall_s"] <= res.seconds
+    # CasADi's clocks of the function evaluations: a part of the solve, at least one call per iteration
+    assert 0.0 < res.extra["evaluation_s"] < res.seconds
 
 
 @pytest.mark.parametrize("velocity", ["max_speed", "equality"])
