@@ -175,6 +175,17 @@ def prepare(nlp: Nlp, config: IpoptConfig, warm: bool = False) -> None:
     _solver(nlp, config, warm)
 
 
+def recorded_iterates(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[list[float], list[np.ndarray]]:
+    """The iterates of the last solve of ``nlp``'s solver instance for (``config``, ``warm``): their wall
+    times (s from the solve's start) and primal points z (nz,), one each per IPOPT iteration, iteration
+    0 first. Empty when that instance has not solved yet or ``config.record_iterates`` is False."""
+    key = ("ipopt", config, warm)
+    if key not in nlp.cache:
+        return [], []
+    rec = nlp.cache[key][1]
+    return list(rec.times), [np.array(z) for z in rec.points]
+
+
 def _trace(stats: dict, rec: _Recorder | None) -> list[dict[str, float]]:
     it = stats.get("iterations") or {}
     objs, inf_pr, inf_du = it.get("obj", []), it.get("inf_pr", []), it.get("inf_du", [])
@@ -264,4 +275,12 @@ def solve(
     )
 
 
-__all__ = ["IpoptConfig", "Status", "evaluation_seconds", "ipopt_options", "prepare", "solve"]
+__all__ = [
+    "IpoptConfig",
+    "Status",
+    "evaluation_seconds",
+    "ipopt_options",
+    "prepare",
+    "recorded_iterates",
+    "solve",
+]

@@ -108,12 +108,12 @@ def p95(values) -> float:
 
 
 def replans_from(planner: Planner, cold, scenario):
-    """The benchmark's replans, each from the cold plan's state: (kind, PlanResult) for the car's
-    schedule shifted by each of SHIFTS and for the start advanced by ADVANCE; each result's
+    """The benchmark's replans, each from the cold plan's state, as they are made: yields (kind,
+    PlanResult) for the car's schedule shifted by each of SHIFTS and for the start advanced by ADVANCE
+    (while one is looked at, ``planner`` holds the state that replan left); each result's
     ``timings["field_callbacks"]`` is the seconds its field callbacks took (0 unless
     :meth:`CallbackClock.install` was called)."""
     state = planner._state
-    out = []
     for kind, kwargs in [
         *(("shift", {"moving_obstacles": shifted(scenario.moving_obstacles, d)}) for d in SHIFTS),
         ("advance", {"t0": ADVANCE}),
@@ -122,8 +122,7 @@ def replans_from(planner: Planner, cold, scenario):
         CallbackClock.reset()
         result = planner.replan(**kwargs)
         result.timings["field_callbacks"] = CallbackClock.seconds
-        out.append((kind, result))
-    return out
+        yield kind, result
 
 
 def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam: bool = True) -> dict:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import ROAD, ROAD_POSES, TIGHT_IPOPT, moving_disc, straight_start
 
-from formulations.ipopt import IpoptConfig, solve
+from formulations.ipopt import IpoptConfig, recorded_iterates, solve
 from formulations.nlp import NlpConfig, build_nlp, n_field_points
 from formulations.problem import Weights, residuals
 from formulations.status import Status
@@ -41,6 +41,12 @@ def test_converges_feasible(velocity):
     assert res.extra["violation"] < 1e-8 and res.trace[-1]["wall_s"] <= res.seconds
     # CasADi's clocks of the function evaluations: a part of the solve, at least one call per iteration
     assert 0.0 < res.extra["evaluation_s"] < res.seconds
+    # every iterate recorded, iteration 0 (the start) first and the solution last, at increasing times
+    times, points = recorded_iterates(nlp, IpoptConfig(), warm=False)
+    assert len(points) == len(times) == res.iterations + 1 and np.all(np.diff(times) >= 0)
+    np.testing.assert_allclose(points[0], np.clip(z0, nlp.lbz, nlp.ubz))
+    np.testing.assert_allclose(points[-1], res.warm["x"])
+    assert recorded_iterates(nlp, IpoptConfig(max_iter=7), warm=False) == ([], [])  # never solved
 
 
 @pytest.mark.parametrize("velocity", ["max_speed", "equality"])
