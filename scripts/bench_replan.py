@@ -24,7 +24,7 @@ For each built-in scenario and seed, in one process (one torch thread):
   (MUMPS's factorisations and solves, the line search, the barrier updates): the summary's last
   column, milliseconds per iteration, medians over the replans.
 
-    python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario]
+    python scripts/bench_replan.py [--seeds 5] [--field-model factored|scenario] [--n-poses 100]
                                    [--replanners ipopt,sqp_osqp] [--out results/replan_bench.json]
 
 ``--replanners``: the NLP methods that plan and replan (default ipopt; sqp_osqp is the SQP with OSQP
@@ -45,7 +45,7 @@ from pathlib import Path
 
 import field.factored_export as factored_export
 from dnfomp_nlp.planner import Planner
-from dnfomp_nlp.planning import one_off_seconds, plan
+from dnfomp_nlp.planning import MAX_POSES, one_off_seconds, plan
 from dnfomp_nlp.scenario import MovingObstacle, problem_from_scenario
 from dnfomp_nlp.scenarios import SCENARIOS
 from formulations.problem import trajectory_cost
@@ -125,15 +125,23 @@ def replans_from(planner: Planner, cold, scenario):
         yield kind, result
 
 
-def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam: bool = True) -> dict:
+def run(
+    name: str,
+    seed: int,
+    field_model: str,
+    method: str = "ipopt",
+    with_adam: bool = True,
+    n_poses: int = 100,
+) -> dict:
     scenario = SCENARIOS[name]()
-    planner = Planner(scenario, method, seed=seed, field_model=field_model)
+    planner = Planner(scenario, method, seed=seed, n_poses=n_poses, field_model=field_model)
     cold = planner.plan()
     row = {
         "scenario": name,
         "seed": seed,
         "method": method,
         "field_model": field_model,
+        "n_poses": n_poses,
         "cold_status": cold.status,
         "cold_total_s": cold.timings["total"] - one_off_seconds(cold.timings),
         "map_field_one_off_s": cold.timings.get("map_field_one_off", 0.0),
@@ -142,7 +150,7 @@ def run(name: str, seed: int, field_model: str, method: str = "ipopt", with_adam
         "cold_cost": cost(scenario, cold.trajectory),
     }
     if with_adam:
-        adam = plan(scenario, "adam", seed=seed, initial=cold.initial)
+        adam = plan(scenario, "adam", seed=seed, n_poses=n_poses, initial=cold.initial)
         row.update(
             adam_status=adam.status,
             adam_total_s=adam.timings["total"],
@@ -214,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--scenarios", default=",".join(SCENARIOS))
     p.add_argument("--field-model", default="factored", choices=("factored", "scenario"))
+    p.add_argument("--n-poses", type=int, default=100, help="poses of every plan (the paper: 100)")
     p.add_argument("--replanners", default="ipopt", help="NLP methods, comma-separated (ipopt, sqp_osqp)")
     p.add_argument("--out", type=Path, default=Path("results/replan_bench.json"))
     args = p.parse_args(argv)
@@ -225,11 +234,13 @@ def main(argv: list[str] | None = None) -> int:
     bad = [m for m in methods if m not in ("ipopt", "sqp_osqp")]
     if bad:
         p.error(f"--replanners: unknown {bad}; choose from ipopt, sqp_osqp")
+    if not 3 <= args.n_poses <= MAX_POSES:
+        p.error(f"--n-poses must be in [3, {MAX_POSES}], got {args.n_poses}")
     rows = []
     for name in args.scenarios.split(","):
         for seed in range(args.seeds):
             for method in methods:
-                rows.append(run(name, seed, args.field_model, method, with_adam=method == methods[0]))
+                rows.append(run(name, seed, args.field_model, method, method == methods[0], args.n_poses))
                 r = rows[-1]
                 keys = ("scenario", "seed", "method", "cold_status", "cold_total_s", "adam_total_s")
                 reps = [(q["kind"], q["status"], round(1e3 * q["total_s"])) for q in r["replans"]]
