@@ -55,7 +55,6 @@ SCENARIO_SUFFIXES = (".json", ".xml")
 DEFAULT_SEEDS = 5
 DEFAULT_N_POSES = 100
 QUICK_N_POSES = 40
-MIN_POSES = 3
 MAX_JOBS = 256
 #: --quick: smaller iteration budgets, applied to every option of that name in the method's config
 #: tree (the applied options are printed and recorded in experiment.json)
@@ -108,7 +107,7 @@ def parse_methods(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dnfomp_nlp.planning import MAX_POSES
+    from dnfomp_nlp.planning import MAX_POSES, MIN_POSES
     from dnfomp_nlp.scenario import builtin_scenarios
 
     scenario_names = [*builtin_scenarios(), *SPECIAL_SCENARIOS]
@@ -191,7 +190,7 @@ def _bounded_int(name: str, value: int, lo: int, hi: int) -> int:
 
 def resolve_settings(args: argparse.Namespace) -> Settings:
     """Validated settings from the parsed arguments; ValueError / TypeError naming the bad input."""
-    from dnfomp_nlp.planning import MAX_POSES, make_config  # plan()'s own bound on the poses
+    from dnfomp_nlp.planning import MAX_POSES, MIN_POSES, make_config  # plan()'s own bounds on the poses
     from field.threads import default_torch_threads
 
     methods = parse_methods(args.methods)

@@ -50,7 +50,7 @@ _SOLVER_FAILURES = {
 }
 #: tolerances of the goal-region check (m, rad, s, m/s): the NLP meets its constraints to ~1e-8
 GOAL_TOLERANCE = 1e-3
-MAX_POSES = 1000
+MIN_POSES, MAX_POSES = 3, 1000  # plan()'s bounds on n_poses
 
 
 class NoPathError(ValueError):
@@ -172,8 +172,8 @@ def _check_args(scenario: Any, seed: Any, n_poses: Any, initial: Any) -> Scenari
         raise ValueError(f"seed must be in [0, 2**32), got {seed}")
     if isinstance(n_poses, bool) or not isinstance(n_poses, (int, np.integer)):
         raise TypeError(f"n_poses must be an integer, got {type(n_poses).__name__} {n_poses!r}")
-    if not 3 <= n_poses <= MAX_POSES:
-        raise ValueError(f"n_poses must be in [3, {MAX_POSES}], got {n_poses}")
+    if not MIN_POSES <= n_poses <= MAX_POSES:
+        raise ValueError(f"n_poses must be in [{MIN_POSES}, {MAX_POSES}], got {n_poses}")
     if initial is not None and not isinstance(initial, Trajectory):
         raise TypeError(f"initial must be a Trajectory or None, got {type(initial).__name__}")
     return check_scenario(scenario)

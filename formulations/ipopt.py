@@ -152,8 +152,13 @@ class _Recorder(ca.Callback):
         return [1 if interrupt.requested() else 0]
 
 
+def _key(config: IpoptConfig, warm: bool) -> tuple:
+    """Where ``nlp.cache`` keeps the solver instance (and its recorder) for these options."""
+    return ("ipopt", config, warm)
+
+
 def _solver(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[ca.Function, _Recorder | None]:
-    key = ("ipopt", config, warm)
+    key = _key(config, warm)
     if key not in nlp.cache:
         opts: dict[str, Any] = {"ipopt": ipopt_options(config, warm), "print_time": False}
         if config.hessian == "exact" and nlp.hess_lag_fn is not None:
@@ -179,11 +184,11 @@ def recorded_iterates(nlp: Nlp, config: IpoptConfig, warm: bool) -> tuple[list[f
     """The iterates of the last solve of ``nlp``'s solver instance for (``config``, ``warm``): their wall
     times (s from the solve's start) and primal points z (nz,), one each per IPOPT iteration, iteration
     0 first. Empty when that instance has not solved yet or ``config.record_iterates`` is False."""
-    key = ("ipopt", config, warm)
+    key = _key(config, warm)
     if key not in nlp.cache:
         return [], []
-    rec = nlp.cache[key][1]
-    return list(rec.times), [np.array(z) for z in rec.points]
+    rec = nlp.cache[key][1]  # its lists are replaced, not cleared, at the next solve
+    return list(rec.times), list(rec.points)
 
 
 def _trace(stats: dict, rec: _Recorder | None) -> list[dict[str, float]]:

@@ -45,7 +45,7 @@ from pathlib import Path
 
 import field.factored_export as factored_export
 from dnfomp_nlp.planner import Planner
-from dnfomp_nlp.planning import MAX_POSES, one_off_seconds, plan
+from dnfomp_nlp.planning import MAX_POSES, MIN_POSES, one_off_seconds, plan
 from dnfomp_nlp.scenario import MovingObstacle, problem_from_scenario
 from dnfomp_nlp.scenarios import SCENARIOS
 from formulations.problem import trajectory_cost
@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [m for m in methods if m not in ("ipopt", "sqp_osqp")]
     if bad:
         p.error(f"--replanners: unknown {bad}; choose from ipopt, sqp_osqp")
-    if not 3 <= args.n_poses <= MAX_POSES:
-        p.error(f"--n-poses must be in [3, {MAX_POSES}], got {args.n_poses}")
+    if not MIN_POSES <= args.n_poses <= MAX_POSES:
+        p.error(f"--n-poses must be in [{MIN_POSES}, {MAX_POSES}], got {args.n_poses}")
     rows = []
     for name in args.scenarios.split(","):
         for seed in range(args.seeds):

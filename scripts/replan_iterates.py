@@ -26,6 +26,7 @@ from bench_replan import ADVANCE, SHIFTS, replans_from  # noqa: E402
 
 from dnfomp_nlp.geometry import check_trajectory  # noqa: E402
 from dnfomp_nlp.planner import Planner  # noqa: E402
+from dnfomp_nlp.planners_nlp import times_ok  # noqa: E402
 from dnfomp_nlp.planning import goal_misses  # noqa: E402
 from dnfomp_nlp.scenarios import SCENARIOS  # noqa: E402
 from dnfomp_nlp.trajectory import Trajectory  # noqa: E402
@@ -36,7 +37,7 @@ from formulations.problem import trajectory_cost  # noqa: E402
 def verified(scenario, nlp, z: np.ndarray, t0: float, tol: float) -> tuple[bool, float]:
     """(is the iterate z a plan: constraints within tol, collision-free, at the goal; its cost)."""
     poses = np.array(nlp.unpack(z))
-    if np.any(np.diff(poses[:, 3]) <= 0.0):
+    if not times_ok(poses):
         return False, float("nan")
     poses[:, 3] += t0
     traj = Trajectory.from_poses(poses)
